@@ -1,0 +1,3 @@
+from lvstudio.cli import main
+
+raise SystemExit(main())

@@ -1,0 +1,188 @@
+"""P1 (continuous, piecewise linear) finite elements on tetrahedral meshes.
+
+Assembly is vectorised over all cells at once: each form computes its ``(m, 4, 4)`` (or
+``(m, 12, 12)``) local matrices with einsums and sums them into a sparse matrix in one call, the
+way scikit-fem's ``BilinearForm`` does. Forms read like their weak forms:
+
+===========================  ========================================================
+``stiffness(basis, w)``      ``(w grad u, grad v)``
+``mass(basis, w)``           ``(w u, v)``; ``lumped=True`` gives the row-sum diagonal
+``elasticity(basis, lam, mu)``  ``(2 mu eps(u) : eps(v) + lam div u div v)``
+``load_p0/p1(basis, f)``     ``(f, v)`` for cellwise or vertexwise data ``f``
+===========================  ========================================================
+
+Coefficients ``w``, ``lam``, ``mu`` are per cell (P0), shape ``(m,)``, or scalars.
+Vector-valued P1 fields are stored as ``(n, 3)`` arrays; the elasticity form uses the
+interleaved unknown ordering ``3 * vertex + component``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+
+from .tetmesh import TetMesh, barycentric_gradients
+
+
+@dataclass(frozen=True, eq=False)
+class P1Basis:
+    """The P1 basis of a mesh: what every form needs, computed once.
+
+    Attributes
+    ----------
+    mesh : the mesh.
+    grads : (m, 4, 3) float64, gradients of the four basis functions of each cell.
+    volumes : (m,) float64, absolute cell volumes (the quadrature weight of P1 forms).
+    """
+
+    mesh: TetMesh
+    grads: np.ndarray
+    volumes: np.ndarray
+
+    @classmethod
+    def of(cls, mesh: TetMesh) -> P1Basis:
+        grads, vol = barycentric_gradients(mesh.points, mesh.tets)
+        return cls(mesh, grads, np.abs(vol))
+
+    @property
+    def n(self) -> int:
+        return self.mesh.n_points
+
+
+def _cellwise(w, m: int) -> np.ndarray:
+    w = np.asarray(w, dtype=np.float64)
+    return np.broadcast_to(w, (m,)) if w.ndim == 0 else w
+
+
+def assemble(tets: np.ndarray, local: np.ndarray, n: int) -> sp.csr_matrix:
+    """Sum local matrices ``local (m, 4, 4)`` of the cells ``tets (m, 4)`` into ``(n, n)``."""
+    rows = np.repeat(tets, 4, axis=1).ravel()
+    cols = np.tile(tets, (1, 4)).ravel()
+    A = sp.coo_matrix((local.ravel(), (rows, cols)), shape=(n, n)).tocsr()
+    A.sum_duplicates()
+    return A
+
+
+def assemble_vector(tets: np.ndarray, local: np.ndarray, n: int) -> np.ndarray:
+    """Sum local vectors ``local (m, 4)`` or ``(m, 4, c)`` of the cells into ``(n,)``/``(n, c)``."""
+    idx = tets.ravel()
+    flat = local.reshape(len(idx), -1)
+    out = np.stack([np.bincount(idx, flat[:, c], minlength=n) for c in range(flat.shape[1])], 1)
+    return out.reshape((n, *local.shape[2:]))
+
+
+def stiffness(basis: P1Basis, w=1.0) -> sp.csr_matrix:
+    """``K_ij = sum_K w_K |K| grad phi_i . grad phi_j``."""
+    wv = _cellwise(w, len(basis.volumes)) * basis.volumes
+    local = np.einsum("k,kid,kjd->kij", wv, basis.grads, basis.grads)
+    return assemble(basis.mesh.tets, local, basis.n)
+
+
+_P1_MASS = (np.ones((4, 4)) + np.eye(4)) / 20.0
+
+
+def mass(basis: P1Basis, w=1.0, lumped: bool = False):
+    """Consistent P1 mass ``M_ij = sum_K w_K int_K phi_i phi_j`` (exact for P0 ``w``).
+
+    With ``lumped=True`` returns the ``(n,)`` diagonal of row sums, ``sum_K w_K |K| / 4``.
+    """
+    wv = _cellwise(w, len(basis.volumes)) * basis.volumes
+    if lumped:
+        return assemble_vector(basis.mesh.tets, np.repeat(wv[:, None] / 4.0, 4, axis=1), basis.n)
+    local = wv[:, None, None] * _P1_MASS
+    return assemble(basis.mesh.tets, local, basis.n)
+
+
+def load_p0(basis: P1Basis, f: np.ndarray) -> np.ndarray:
+    """Load vector ``b_i = int f phi_i`` for cellwise-constant ``f (m,)`` or ``(m, c)``."""
+    f = np.asarray(f, dtype=np.float64)
+    local = np.repeat((f * _expand(basis.volumes / 4.0, f))[:, None], 4, axis=1)
+    return assemble_vector(basis.mesh.tets, local, basis.n)
+
+
+def load_p1(basis: P1Basis, f: np.ndarray) -> np.ndarray:
+    """Load vector ``b_i = int f phi_i`` for P1 ``f (n,)`` or ``(n, c)``, integrated exactly."""
+    fv = np.asarray(f, dtype=np.float64)[basis.mesh.tets]  # (m, 4, ...)
+    local = np.einsum("ij,kj...->ki...", _P1_MASS, fv) * _expand(basis.volumes, fv[:, 0])[:, None]
+    return assemble_vector(basis.mesh.tets, local, basis.n)
+
+
+def _expand(v: np.ndarray, like: np.ndarray) -> np.ndarray:
+    return v.reshape(v.shape + (1,) * (like.ndim - 1))
+
+
+def gradient_p0(basis: P1Basis, u: np.ndarray) -> np.ndarray:
+    """Cellwise gradient of a P1 field ``u (n,)``: ``(m, 3)``; of ``u (n, c)``: ``(m, c, 3)``."""
+    uv = u[basis.mesh.tets]
+    if u.ndim == 1:
+        return np.einsum("kid,ki->kd", basis.grads, uv)
+    return np.einsum("kid,kic->kcd", basis.grads, uv)
+
+
+def gradient_p1(basis: P1Basis, u: np.ndarray) -> np.ndarray:
+    """Recovered vertex gradient: the volume-weighted average of the cell gradients around
+    each vertex (the lumped-mass L2 projection of the P0 gradient). ``(n, 3)`` for ``u (n,)``."""
+    g = gradient_p0(basis, u)
+    return project_p0(basis, g)
+
+
+def project_p0(basis: P1Basis, values: np.ndarray) -> np.ndarray:
+    """Lumped L2 projection of cell values ``(m, ...)`` onto P1: ``(n, ...)``."""
+    num = load_p0(basis, values)
+    den = mass(basis, lumped=True)
+    return num / _expand(den, num)
+
+
+def elasticity(basis: P1Basis, lam=0.0, mu=1.0) -> sp.csr_matrix:
+    """Linear elasticity ``(2 mu eps(u) : eps(v) + lam div u div v)``, ``(3n, 3n)``.
+
+    Unknowns are interleaved, ``3 * vertex + component``. ``lam`` and ``mu`` are Lamé
+    coefficients per cell ``(m,)`` or scalars; the thesis's ``E = 1, nu = 0`` is
+    ``lam = 0, mu = 1/2``.
+    """
+    m = len(basis.volumes)
+    lw = _cellwise(lam, m) * basis.volumes
+    mw = _cellwise(mu, m) * basis.volumes
+    G = basis.grads
+    # local[k, i, a, j, b] = mu (G_i.G_j d_ab + G_ib G_ja) + lam G_ia G_jb
+    gg = np.einsum("kid,kjd->kij", G, G)
+    local = (
+        np.einsum("k,kij,ab->kiajb", mw, gg, np.eye(3))
+        + np.einsum("k,kib,kja->kiajb", mw, G, G)
+        + np.einsum("k,kia,kjb->kiajb", lw, G, G)
+    ).reshape(m, 12, 12)
+    dofs = (3 * basis.mesh.tets[:, :, None] + np.arange(3)).reshape(m, 12)
+    rows = np.repeat(dofs, 12, axis=1).ravel()
+    cols = np.tile(dofs, (1, 12)).ravel()
+    n3 = 3 * basis.n
+    A = sp.coo_matrix((local.ravel(), (rows, cols)), shape=(n3, n3)).tocsr()
+    A.sum_duplicates()
+    return A
+
+
+def condense(A: sp.spmatrix, b: np.ndarray, fixed: np.ndarray, values: np.ndarray):
+    """Eliminate Dirichlet unknowns: ``A x = b`` with ``x[fixed] = values``.
+
+    Returns ``(A_II, b_I, free)`` where ``free`` indexes the remaining unknowns and
+    ``b_I = b[free] - A[free, fixed] values``; ``b`` and ``values`` may have trailing columns.
+    Solve ``A_II x_I = b_I`` and scatter with :func:`expand`.
+    """
+    n = A.shape[0]
+    mask = np.ones(n, dtype=bool)
+    mask[fixed] = False
+    free = np.flatnonzero(mask)
+    A = A.tocsr()
+    A_II = A[free][:, free]
+    b_I = b[free] - A[free][:, fixed] @ values
+    return A_II, b_I, free
+
+
+def expand(x_free: np.ndarray, free: np.ndarray, fixed: np.ndarray, values: np.ndarray):
+    """Scatter free and fixed values into one full vector (or ``(n, c)`` array)."""
+    n = len(free) + len(fixed)
+    x = np.zeros((n, *x_free.shape[1:]))
+    x[free] = x_free
+    x[fixed] = values
+    return x

@@ -1,0 +1,192 @@
+"""Tetrahedral meshes: geometry of P1 cells, boundary facets, and element quality.
+
+All functions are vectorised over cells. Shapes follow one layout: ``points (n, 3) float64``,
+``tets (m, 4) int64``; a cell is positively oriented when ``det[x1-x0, x2-x0, x3-x0] > 0``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from ._arrays import as_cells, as_points, frozen
+from .tolerances import TOL
+
+
+@dataclass(frozen=True, eq=False)
+class TetMesh:
+    """A tetrahedral mesh.
+
+    Attributes
+    ----------
+    points : (n, 3) float64
+        Vertex coordinates, in the units of the geometry (file units for patient meshes).
+    tets : (m, 4) int64
+        Vertex indices of each cell.
+    """
+
+    points: np.ndarray
+    tets: np.ndarray
+
+    def __post_init__(self):
+        pts = as_points(self.points)
+        object.__setattr__(self, "points", pts)
+        object.__setattr__(self, "tets", as_cells(self.tets, len(pts), 4, "tets"))
+
+    def with_points(self, points: np.ndarray) -> TetMesh:
+        """The same connectivity at new coordinates ``points (n, 3)``."""
+        return replace(self, points=points)
+
+    @property
+    def n_points(self) -> int:
+        return len(self.points)
+
+    @property
+    def n_tets(self) -> int:
+        return len(self.tets)
+
+    @property
+    def edge_matrices(self) -> np.ndarray:
+        """(m, 3, 3) float64: columns ``x1-x0, x2-x0, x3-x0`` of every cell."""
+        x = self.points[self.tets]
+        return np.transpose(x[:, 1:] - x[:, :1], (0, 2, 1))
+
+    @property
+    def signed_volumes(self) -> np.ndarray:
+        """(m,) float64: signed cell volumes (negative for inverted cells)."""
+        return signed_volumes(self.points, self.tets)
+
+    @property
+    def volume(self) -> float:
+        """Total volume, the sum of the signed cell volumes."""
+        return float(self.signed_volumes.sum())
+
+    @property
+    def edges(self) -> np.ndarray:
+        """(e, 2) int64: unique edges, each sorted, in lexicographic order."""
+        return unique_edges(self.tets)
+
+    def boundary_facets(self) -> np.ndarray:
+        """(b, 3) int64: the faces that belong to one cell only, ordered so that their
+        normal (right-hand rule) points out of that cell."""
+        return boundary_facets(self.tets)
+
+    def boundary_vertices(self) -> np.ndarray:
+        """(nb,) int64: sorted indices of the vertices on the boundary."""
+        return np.unique(self.boundary_facets())
+
+    def quality(self) -> np.ndarray:
+        """(m,) float64: signed mean-ratio quality, see :func:`mean_ratio`."""
+        return mean_ratio(self.points, self.tets)
+
+    def min_dihedral_degrees(self) -> float:
+        """Smallest dihedral angle over all cells, in degrees."""
+        return float(np.degrees(dihedral_angles(self.points, self.tets).min()))
+
+
+def signed_volumes(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
+    """(m,) float64: signed volumes of the cells ``tets (m, 4)`` over ``points (n, 3)``."""
+    x = points[tets]
+    a, b, c = x[:, 1] - x[:, 0], x[:, 2] - x[:, 0], x[:, 3] - x[:, 0]
+    return np.einsum("ij,ij->i", a, np.cross(b, c)) / 6.0
+
+
+def barycentric_gradients(points: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Gradients of the four P1 basis functions of every cell.
+
+    Returns
+    -------
+    grads : (m, 4, 3) float64
+        ``grads[k, i]`` is the (constant) gradient of the barycentric coordinate of vertex ``i``
+        in cell ``k``, in inverse length units.
+    volumes : (m,) float64
+        Signed cell volumes.
+    """
+    x = points[tets]
+    a, b, c = x[:, 1] - x[:, 0], x[:, 2] - x[:, 0], x[:, 3] - x[:, 0]
+    bc, ca, ab = np.cross(b, c), np.cross(c, a), np.cross(a, b)
+    det = np.einsum("ij,ij->i", a, bc)
+    # The rows of inv([a b c]) are (b x c, c x a, a x b) / det.
+    with np.errstate(divide="ignore", invalid="ignore"):
+        g = np.stack([bc, ca, ab], axis=1) / det[:, None, None]
+    grads = np.concatenate([-g.sum(axis=1, keepdims=True), g], axis=1)
+    return grads, det / 6.0
+
+
+# The unit-edge regular tetrahedron: J = E @ inv(W) maps it onto a cell with edge matrix E.
+_W = np.array(
+    [[1.0, 0.5, 0.5], [0.0, np.sqrt(3) / 2, np.sqrt(3) / 6], [0.0, 0.0, np.sqrt(2.0 / 3.0)]]
+)
+_W_INV = np.linalg.inv(_W)
+
+
+def mean_ratio(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
+    """Signed mean-ratio quality of every cell.
+
+    ``mu = 3 |det J|^(2/3) / ||J||_F^2`` with ``J`` the map from the unit equilateral tetrahedron
+    onto the cell (Unicorn's ``MeshQuality``; the thesis's eq. 2.7 prints its reciprocal).
+    ``mu`` is 1 for an equilateral cell, tends to 0 as the cell degenerates and is scale-free.
+
+    Returns
+    -------
+    (m,) float64
+        ``mu`` for positively oriented cells; ``-mu`` for inverted ones and ``0`` for degenerate
+        ones, so ``q <= 0`` counts the invalid cells.
+    """
+    x = points[tets]
+    E = np.transpose(x[:, 1:] - x[:, :1], (0, 2, 1))
+    J = E @ _W_INV
+    det = np.linalg.det(J)
+    fro2 = np.einsum("kij,kij->k", J, J)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        mu = 3.0 * np.abs(det) ** (2.0 / 3.0) / fro2
+    mu = np.where(fro2 > 0, mu, 0.0)
+    scale = np.abs(det).mean() if len(det) else 0.0
+    return np.where(det > TOL.inverted * scale, mu, np.where(det < 0, -mu, 0.0))
+
+
+def dihedral_angles(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
+    """(m, 6) float64: the six interior dihedral angles of every cell, in radians.
+
+    The gradient of barycentric coordinate ``i`` is the inward normal of the face opposite
+    vertex ``i``, scaled; the dihedral angle at the edge shared by faces ``i`` and ``j`` is
+    ``pi - angle(grad_i, grad_j)``.
+    """
+    g, _ = barycentric_gradients(points, tets)
+    n = g / np.linalg.norm(g, axis=2, keepdims=True)
+    pairs = [(0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)]
+    cos = np.stack([-np.einsum("ij,ij->i", n[:, i], n[:, j]) for i, j in pairs], axis=1)
+    return np.arccos(np.clip(cos, -1.0, 1.0))
+
+
+# Local faces opposite vertex 0..3, ordered so that the right-hand normal points away from the
+# opposite vertex for a positively oriented cell.
+_FACES = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]])
+_EDGES = np.array([[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]])
+
+
+def all_faces(tets: np.ndarray) -> np.ndarray:
+    """(4m, 3) int64: the four outward-ordered faces of every cell, cell by cell."""
+    return tets[:, _FACES].reshape(-1, 3)
+
+
+def boundary_facets(tets: np.ndarray) -> np.ndarray:
+    """(b, 3) int64: faces of exactly one cell, outward for positively oriented cells."""
+    faces = all_faces(tets)
+    key = np.sort(faces, axis=1)
+    _, inverse, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    return frozen(faces[counts[inverse.ravel()] == 1])
+
+
+def unique_edges(tets: np.ndarray) -> np.ndarray:
+    """(e, 2) int64: the sorted unique edges of ``tets (m, 4)``."""
+    e = np.sort(tets[:, _EDGES].reshape(-1, 2), axis=1)
+    return np.unique(e, axis=0)
+
+
+def cell_diameters(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
+    """(m,) float64: the longest edge of every cell, the local mesh size ``h``."""
+    x = points[tets]
+    d = x[:, _EDGES[:, 0]] - x[:, _EDGES[:, 1]]
+    return np.sqrt(np.einsum("kij,kij->ki", d, d).max(axis=1))
