@@ -44,10 +44,19 @@ def atomic_path(path: str | Path, *, forbid: tuple[str | Path, ...] = ()) -> Ite
     tmp_path = Path(tmp)
     try:
         yield tmp_path
+        # mkstemp makes the file private (0600); give it the mode a plain open() would, so a
+        # solver running under another account can read the mesh.
+        os.chmod(tmp_path, 0o666 & ~_umask())
         os.replace(tmp_path, path)
     except BaseException:
         tmp_path.unlink(missing_ok=True)
         raise
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
 
 
 def write_text(path: str | Path, text: str, **kw) -> None:
@@ -57,5 +66,9 @@ def write_text(path: str | Path, text: str, **kw) -> None:
 
 
 def write_json(path: str | Path, data, **kw) -> None:
-    """Write ``data`` as indented JSON (keys in insertion order) to ``path`` atomically."""
-    write_text(path, json.dumps(data, indent=2, allow_nan=True) + "\n", **kw)
+    """Write ``data`` as indented JSON (keys in insertion order) to ``path`` atomically.
+
+    NaN and infinities are not JSON: pass data through
+    :func:`lvstudio.engine.writers.jsonable` first (it maps them to ``null``).
+    """
+    write_text(path, json.dumps(data, indent=2, allow_nan=False) + "\n", **kw)
