@@ -18,6 +18,7 @@ interleaved unknown ordering ``3 * vertex + component``.
 
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass
 
 import numpy as np
@@ -56,13 +57,49 @@ def _cellwise(w, m: int) -> np.ndarray:
     return np.broadcast_to(w, (m,)) if w.ndim == 0 else w
 
 
+class _Pattern:
+    """The CSR sparsity of a connectivity, and where each local entry lands in it.
+
+    Assembling into a known pattern is one ``bincount`` instead of a COO sort, which matters
+    when the same connectivity is assembled every deformation step.
+    """
+
+    def __init__(self, dofs: np.ndarray, n: int):
+        k = dofs.shape[1]
+        rows = np.repeat(dofs, k, axis=1).ravel()
+        cols = np.tile(dofs, (1, k)).ravel()
+        key = rows * n + cols
+        uniq, self.slot = np.unique(key, return_inverse=True)
+        self.indptr = np.searchsorted(uniq // n, np.arange(n + 1)).astype(np.int64)
+        self.indices = (uniq % n).astype(np.int64)
+        self.n = n
+
+    def matrix(self, local: np.ndarray) -> sp.csr_matrix:
+        data = np.bincount(self.slot, local.ravel(), minlength=len(self.indices))
+        return sp.csr_matrix((data, self.indices, self.indptr), shape=(self.n, self.n))
+
+
+_PATTERNS: dict[tuple[int, int, int], tuple[weakref.ref, _Pattern]] = {}
+
+
+def _pattern(dofs: np.ndarray, n: int) -> _Pattern:
+    """The cached pattern of ``dofs`` (keyed by the array object: meshes made with
+    ``TetMesh.with_points`` share their read-only ``tets`` array and so their pattern)."""
+    key = (id(dofs), n, dofs.shape[1])
+    hit = _PATTERNS.get(key)
+    if hit is not None and hit[0]() is dofs:
+        return hit[1]
+    pat = _Pattern(dofs, n)
+    if not dofs.flags.writeable:  # a mutable array could change under the cache
+        for k in [k for k, (ref, _) in _PATTERNS.items() if ref() is None]:
+            del _PATTERNS[k]
+        _PATTERNS[key] = (weakref.ref(dofs), pat)
+    return pat
+
+
 def assemble(tets: np.ndarray, local: np.ndarray, n: int) -> sp.csr_matrix:
-    """Sum local matrices ``local (m, 4, 4)`` of the cells ``tets (m, 4)`` into ``(n, n)``."""
-    rows = np.repeat(tets, 4, axis=1).ravel()
-    cols = np.tile(tets, (1, 4)).ravel()
-    A = sp.coo_matrix((local.ravel(), (rows, cols)), shape=(n, n)).tocsr()
-    A.sum_duplicates()
-    return A
+    """Sum local matrices ``local (m, k, k)`` of the cells ``tets (m, k)`` into ``(n, n)``."""
+    return _pattern(tets, n).matrix(local)
 
 
 def assemble_vector(tets: np.ndarray, local: np.ndarray, n: int) -> np.ndarray:
@@ -153,13 +190,22 @@ def elasticity(basis: P1Basis, lam=0.0, mu=1.0) -> sp.csr_matrix:
         + np.einsum("k,kib,kja->kiajb", mw, G, G)
         + np.einsum("k,kia,kjb->kiajb", lw, G, G)
     ).reshape(m, 12, 12)
-    dofs = (3 * basis.mesh.tets[:, :, None] + np.arange(3)).reshape(m, 12)
-    rows = np.repeat(dofs, 12, axis=1).ravel()
-    cols = np.tile(dofs, (1, 12)).ravel()
-    n3 = 3 * basis.n
-    A = sp.coo_matrix((local.ravel(), (rows, cols)), shape=(n3, n3)).tocsr()
-    A.sum_duplicates()
-    return A
+    return _pattern(_vector_dofs(basis.mesh.tets), 3 * basis.n).matrix(local)
+
+
+def _vector_dofs(tets: np.ndarray) -> np.ndarray:
+    """(m, 12) interleaved vector unknowns of every cell, cached per connectivity."""
+    hit = _VECTOR_DOFS.get(id(tets))
+    if hit is not None and hit[0]() is tets:
+        return hit[1]
+    dofs = (3 * tets[:, :, None] + np.arange(3)).reshape(len(tets), 12)
+    dofs.setflags(write=False)
+    if not tets.flags.writeable:
+        _VECTOR_DOFS[id(tets)] = (weakref.ref(tets), dofs)
+    return dofs
+
+
+_VECTOR_DOFS: dict[int, tuple[weakref.ref, np.ndarray]] = {}
 
 
 def condense(A: sp.spmatrix, b: np.ndarray, fixed: np.ndarray, values: np.ndarray):

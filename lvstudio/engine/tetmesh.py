@@ -103,15 +103,26 @@ def barycentric_gradients(points: np.ndarray, tets: np.ndarray) -> tuple[np.ndar
     volumes : (m,) float64
         Signed cell volumes.
     """
-    x = points[tets]
-    a, b, c = x[:, 1] - x[:, 0], x[:, 2] - x[:, 0], x[:, 3] - x[:, 0]
-    bc, ca, ab = np.cross(b, c), np.cross(c, a), np.cross(a, b)
-    det = np.einsum("ij,ij->i", a, bc)
+    # Component-major gathers keep every operation on contiguous (m,) rows (~1.5x faster).
+    X = points.T[:, tets]  # (3, m, 4)
+    a, b, c = (X[:, :, k] - X[:, :, 0] for k in (1, 2, 3))
+    bc, ca, ab = _cross(b, c), _cross(c, a), _cross(a, b)
+    det = (a * bc).sum(axis=0)
     # The rows of inv([a b c]) are (b x c, c x a, a x b) / det.
     with np.errstate(divide="ignore", invalid="ignore"):
-        g = np.stack([bc, ca, ab], axis=1) / det[:, None, None]
-    grads = np.concatenate([-g.sum(axis=1, keepdims=True), g], axis=1)
+        inv = 1.0 / det
+    grads = np.zeros((len(det), 4, 3))
+    for k, row in enumerate((bc, ca, ab), start=1):
+        grads[:, k] = (row * inv).T
+    grads[:, 0] = -(grads[:, 1] + grads[:, 2] + grads[:, 3])
     return grads, det / 6.0
+
+
+def _cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Cross product of component-major ``(3, m)`` vectors."""
+    return np.stack(
+        [u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]]
+    )
 
 
 # The unit-edge regular tetrahedron: J = E @ inv(W) maps it onto a cell with edge matrix E.
@@ -175,14 +186,62 @@ def boundary_facets(tets: np.ndarray) -> np.ndarray:
     """(b, 3) int64: faces of exactly one cell, outward for positively oriented cells."""
     faces = all_faces(tets)
     key = np.sort(faces, axis=1)
-    _, inverse, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    _, inverse, counts = unique_rows(key, return_inverse=True, return_counts=True)
     return frozen(faces[counts[inverse.ravel()] == 1])
 
 
 def unique_edges(tets: np.ndarray) -> np.ndarray:
     """(e, 2) int64: the sorted unique edges of ``tets (m, 4)``."""
-    e = np.sort(tets[:, _EDGES].reshape(-1, 2), axis=1)
-    return np.unique(e, axis=0)
+    e = tets[:, _EDGES].reshape(-1, 2)
+    return unique_rows(np.stack([e.min(axis=1), e.max(axis=1)], axis=1))
+
+
+def unique_rows(
+    rows: np.ndarray,
+    return_index: bool = False,
+    return_inverse: bool = False,
+    return_counts: bool = False,
+):
+    """``np.unique(rows, axis=0, ...)`` for ``rows (k, w)`` of non-negative integers.
+
+    Same results in the same order, many times faster: each row is packed into one int64 key
+    (its digits in base ``rows.max() + 1``) whenever that cannot overflow, and the keys are
+    sorted directly (``np.unique`` with ``axis=0`` sorts the rows as structured records).
+    """
+    rows = np.asarray(rows, dtype=np.int64)
+    flags = (return_index, return_inverse, return_counts)
+    base = int(rows.max()) + 1 if rows.size else 1
+    if base ** rows.shape[1] >= 2**63:
+        return np.unique(
+            rows,
+            axis=0,
+            return_index=return_index,
+            return_inverse=return_inverse,
+            return_counts=return_counts,
+        )
+    key = np.zeros(len(rows), dtype=np.int64)
+    for j in range(rows.shape[1]):
+        key = key * base + rows[:, j]
+    # A stable sort makes the index of each key its first occurrence, as np.unique's is.
+    order = np.argsort(key, kind="stable" if return_index else None) if any(flags) else None
+    sk = key[order] if order is not None else np.sort(key)
+    first = np.r_[True, sk[1:] != sk[:-1]] if len(sk) else np.zeros(0, dtype=bool)
+    keys = sk[first]
+    digits = np.zeros((len(keys), rows.shape[1]), dtype=np.int64)
+    for j in range(rows.shape[1] - 1, -1, -1):
+        keys, digits[:, j] = np.divmod(keys, base)
+    if order is None:
+        return digits
+    out = [digits]
+    if return_index:
+        out.append(order[first])
+    if return_inverse:
+        inverse = np.zeros(len(rows), dtype=np.int64)
+        inverse[order] = np.cumsum(first) - 1
+        out.append(inverse)
+    if return_counts:
+        out.append(np.diff(np.r_[np.flatnonzero(first), len(sk)]))
+    return tuple(out)
 
 
 def cell_diameters(points: np.ndarray, tets: np.ndarray) -> np.ndarray:

@@ -23,13 +23,23 @@ class Tolerances:
     solver_rtol: float = 1e-8
     #: Hard cap on iterative solver iterations (a solve that needs more is reported).
     solver_maxiter: int = 500
-    #: Below this many unknowns a sparse direct solve beats multigrid-preconditioned CG here.
-    direct_solver_max_unknowns: int = 4000
+    #: Below this many unknowns a sparse direct solve beats multigrid-preconditioned CG here
+    #: (``benchmarks/solvers.py``: the crossover is 0.7k-1.3k for the scalar Laplacian).
+    direct_solver_max_unknowns: int = 1000
     #: Newton iterations of the Eikonal stop when the update's max-norm falls below this
     #: times the domain's diagonal.
     newton_tol: float = 1e-8
     #: Barycentric coordinates down to minus this still count as inside a cell.
     barycentric: float = 1e-9
+    #: Pseudo-time stepping of the GVF stops when a step changes U by less than this, relative
+    #: (L2 over the nodes); the distance to the steady state is larger by ~1/(dt lambda_min).
+    gvf_step_rtol: float = 1e-7
+    #: Untangling regularises cell volumes below this fraction of the mean cell volume
+    #: (Escobar's epsilon): smaller repairs more slowly, larger leaves cells barely valid.
+    untangle_epsilon: float = 1e-2
+    #: Mesh optimisation leaves a vertex where a Newton step would lower its energy (the sum of
+    #: ``1/mu`` over its cells) by less than this fraction.
+    optimize_rtol: float = 1e-4
 
 
 TOL = Tolerances()
