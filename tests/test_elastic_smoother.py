@@ -11,7 +11,6 @@ from lvstudio.engine.elastic_smoother import (
     hooke,
     initial_tensor,
     lame,
-    longest_edges,
     tensor_load,
     tensor_rate,
     unsigned_quality,
@@ -19,7 +18,7 @@ from lvstudio.engine.elastic_smoother import (
 )
 from lvstudio.engine.errors import ParameterError
 from lvstudio.engine.grid import BoxGrid
-from lvstudio.engine.tetmesh import TetMesh
+from lvstudio.engine.tetmesh import TetMesh, cell_diameters
 
 
 def grid_ball(n: int = 8) -> TetMesh:
@@ -67,7 +66,7 @@ def unicorn_map(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
 def test_initial_tensor_and_quality_are_unicorns():
     mesh = perturbed(grid_ball(4), 0.3)
     Bmap = unicorn_map(mesh.points, mesh.tets)
-    h0 = longest_edges(mesh.points, mesh.tets)
+    h0 = cell_diameters(mesh.points, mesh.tets)
     C = np.linalg.inv(Bmap)
     expected = (h0**2 / 3.0)[:, None, None] * np.einsum("kra,krb->kab", C, C)
     assert np.allclose(initial_tensor(fem.P1Basis.of(mesh), h0), expected, rtol=1e-12)
@@ -81,7 +80,7 @@ def test_tensor_is_identity_for_an_equilateral_cell_of_the_default_size():
     basis = fem.P1Basis.of(tet)
     assert np.allclose(initial_tensor(basis, volume_equivalent_h0(tet.points, tet.tets)), np.eye(3))
     # Unicorn's demos pass the longest edge: an equilateral cell then has B = I / 3.
-    assert np.allclose(initial_tensor(basis, longest_edges(tet.points, tet.tets)), np.eye(3) / 3)
+    assert np.allclose(initial_tensor(basis, cell_diameters(tet.points, tet.tets)), np.eye(3) / 3)
 
 
 def test_default_tensor_has_unit_determinant():
@@ -182,7 +181,7 @@ def test_time_steps_follow_unicorn():
     mesh = perturbed(grid_ball(6))
     s = ElasticSmoother(mesh)
     mu0 = unsigned_quality(mesh.points, mesh.tets).min()
-    assert s.k == pytest.approx(0.5 * longest_edges(mesh.points, mesh.tets).min() * mu0)
+    assert s.k == pytest.approx(0.5 * cell_diameters(mesh.points, mesh.tets).min() * mu0)
     first = s.step()
     hh = np.cbrt(np.abs(s.current_mesh().signed_volumes)).min()
     mu = unsigned_quality(first.points, mesh.tets).min()

@@ -75,7 +75,7 @@ import scipy.sparse.linalg as spla
 from . import fem
 from .errors import FitError, ParameterError
 from .solvers import SPDSolver, rigid_body_modes
-from .tetmesh import TetMesh, mean_ratio, signed_volumes
+from .tetmesh import TetMesh, cell_diameters, mean_ratio, signed_volumes
 from .tolerances import TOL
 
 log = logging.getLogger(__name__)
@@ -168,13 +168,6 @@ def tensor_load(basis: fem.P1Basis, T: np.ndarray) -> np.ndarray:
     return fem.assemble_vector(basis.mesh.tets, local, basis.n)
 
 
-def longest_edges(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
-    """(m,) float64: the longest edge of every cell (Unicorn's ``MeshQuality::myDiameter``)."""
-    x = points[tets]
-    d = x[:, [0, 0, 0, 1, 1, 2]] - x[:, [1, 2, 3, 2, 3, 3]]
-    return np.sqrt(np.einsum("kij,kij->ki", d, d).max(axis=1))
-
-
 def unsigned_quality(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
     """(m,) float64: mean ratio of ``|det J|`` (Unicorn's ``MeshQuality::cellQuality``)."""
     return np.abs(mean_ratio(points, tets))
@@ -204,8 +197,8 @@ class ElasticSmoother:
     h0 : target size per cell ``(m,)`` or scalar, in the mesh's length unit. Default: the
         volume-equivalent size (:func:`volume_equivalent_h0`), for which ``det B = 1`` in every
         cell so the initial stress only measures shape. Unicorn's demos pass each cell's
-        longest edge, :func:`longest_edges`, which makes an equilateral cell
-        ``B = I / 3``: a uniform tension that shrinks the mesh when the boundary is free.
+        longest edge (:func:`~lvstudio.engine.tetmesh.cell_diameters`), which makes an
+        equilateral cell ``B = I / 3``: a uniform tension that shrinks the mesh when the boundary is free.
     fixed : (n,) bool, vertices held at ``U = 0``. Default: the boundary vertices (Unicorn).
     force : ``force(points (n, 3)) -> (n, 3)``, the external force at the current positions
         (P1, entering as ``(ff, v)``). Default: none.
@@ -286,7 +279,7 @@ class ElasticSmoother:
         self._state = _State(basis, B0.copy(), np.zeros((n, 3)))
         q = self._quality(mesh.points)
         #: The time step of the next step (Unicorn's rule; may be set).
-        self.k = 0.5 * float(longest_edges(mesh.points, mesh.tets).min()) * float(q.min())
+        self.k = 0.5 * float(cell_diameters(mesh.points, mesh.tets).min()) * float(q.min())
         #: Steps taken so far.
         self.steps = 0
 

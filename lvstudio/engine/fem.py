@@ -69,7 +69,13 @@ class _Pattern:
         rows = np.repeat(dofs, k, axis=1).ravel()
         cols = np.tile(dofs, (1, k)).ravel()
         key = rows * n + cols
-        uniq, self.slot = np.unique(key, return_inverse=True)
+        order = np.argsort(key, kind="stable")  # a sort: np.unique is ~5x slower here
+        sk = key[order]
+        first = np.ones(len(sk), dtype=bool)
+        first[1:] = sk[1:] != sk[:-1]
+        uniq = sk[first]
+        self.slot = np.zeros(len(key), dtype=np.int64)
+        self.slot[order] = np.cumsum(first) - 1
         self.indptr = np.searchsorted(uniq // n, np.arange(n + 1)).astype(np.int64)
         self.indices = (uniq % n).astype(np.int64)
         self.n = n
@@ -113,7 +119,8 @@ def assemble_vector(tets: np.ndarray, local: np.ndarray, n: int) -> np.ndarray:
 def stiffness(basis: P1Basis, w=1.0) -> sp.csr_matrix:
     """``K_ij = sum_K w_K |K| grad phi_i . grad phi_j``."""
     wv = _cellwise(w, len(basis.volumes)) * basis.volumes
-    local = np.einsum("k,kid,kjd->kij", wv, basis.grads, basis.grads)
+    G = basis.grads
+    local = (G * wv[:, None, None]) @ G.transpose(0, 2, 1)  # batched matmul beats einsum 2x
     return assemble(basis.mesh.tets, local, basis.n)
 
 

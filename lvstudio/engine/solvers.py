@@ -62,7 +62,12 @@ class SPDSolver:
             self._lu = spla.splu(self.A.tocsc())
         else:
             B = near_nullspace if near_nullspace is not None else np.ones((n, 1))
-            ml = pyamg.smoothed_aggregation_solver(self.A, B=B, max_coarse=500)
+            # Local Jacobi weighting instead of pyamg's default spectral-radius estimate,
+            # which starts from a random vector: same CG iterations, faster setup, and the
+            # same result on every run.
+            ml = pyamg.smoothed_aggregation_solver(
+                self.A, B=B, max_coarse=500, smooth=("jacobi", {"weighting": "local"})
+            )
             self._M = ml.aspreconditioner(cycle="V")
 
     def with_matrix(self, A: sp.spmatrix) -> SPDSolver:
