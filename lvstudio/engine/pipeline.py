@@ -1,0 +1,406 @@
+"""One frame's fit, as a generator of events: target + template + parameters -> tagged mesh.
+
+``fit_events(target, params)`` yields an :class:`~lvstudio.engine.events.Event` after every
+stage and every deformation step and returns a :class:`FitResult`. What each stage's event
+carries (``arrays``; ``n_bg`` background vertices, ``n``/``m`` vertices/cells of the mesh named
+by ``meta["mesh"]``):
+
+============  ==========================================================================
+placement     ``points (n, 3)``, ``tets (m, 4)``, ``facets (b, 3)`` of the placed template
+              (and ``coarse_*`` of the coarse companion that the flow moves, if any)
+background    none; ``meta``: ``origin``, ``h``, ``shape`` of the background grid
+distance      ``g (n_bg,)``, the distance to the target at the background vertices
+edge_map      ``f (n_bg,)``
+gvf           ``U (n_bg, 3)``
+flow          ``points (n, 3)``, ``quality (m,)``; ``scalars``: volume, min/mean quality,
+              fit mean/max, tau, max move (one event per step)
+snap          ``points``, ``quality`` of the fine mesh, boundary on the target
+smooth        ``points``, ``quality`` after quality optimisation
+done          ``points``, ``quality``, ``fit_error (n,)``, ``facet_tags (b,)``
+============  ==========================================================================
+
+Default mode: the GVF is computed once on a fixed background grid around the target and the
+placed template; the template (its coarse companion when it has one) flows under it with the
+quality-weighted extension; the motion is carried to the fine template, whose boundary is
+snapped onto the target and whose interior is re-solved from the undeformed template in
+increments; quality optimisation finishes. Thesis mode runs the thesis's Algorithm 2 as
+written (see :mod:`lvstudio.engine.thesis`).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Generator
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import templates
+from .distance import SurfaceDistance
+from .edgemap import edge_map
+from .eikonal import solve_eikonal
+from .errors import FitError
+from .events import Event
+from .extension import extend_in_increments
+from .flow import BoundaryTopology, gvf_flow
+from .grid import BoxGrid
+from .gvf import solve_gvf
+from .locate import prolongation_matrix
+from .optimize import relax_on_surface, smooth_quality, untangle
+from .params import FitParams
+from .placement import apply_map, mesh_moments, placing_map
+from .target import Target
+from .tetmesh import TetMesh, dihedral_angles, mean_ratio
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class FitResult:
+    """A fitted mesh and everything known about how it was made.
+
+    Attributes
+    ----------
+    mesh : the fitted mesh (file units).
+    facets : (b, 3) int64, outward boundary facets.
+    facet_tags : (b,) int32, the target tag each facet lies on (0 wall, k cap k).
+    markers : tag -> name.
+    fit_error : (n,) float64, distance of each boundary vertex to the target, NaN inside.
+    quality : (m,) float64, signed mean ratio per cell.
+    report : JSON-ready figures (see :func:`fit_report`).
+    history : per-step rows (step, volume, min/mean quality, fit mean/max, ...).
+    """
+
+    mesh: TetMesh
+    facets: np.ndarray
+    facet_tags: np.ndarray
+    markers: dict[int, str]
+    fit_error: np.ndarray
+    quality: np.ndarray
+    report: dict
+    history: list[dict] = field(default_factory=list)
+
+    @property
+    def n_inverted(self) -> int:
+        return int((self.quality <= 0).sum())
+
+
+class _Clock:
+    """Per-stage wall times."""
+
+    def __init__(self):
+        self.times: dict[str, float] = {}
+        self._t = time.perf_counter()
+
+    def lap(self, stage: str) -> float:
+        now = time.perf_counter()
+        self.times[stage] = self.times.get(stage, 0.0) + now - self._t
+        self._t = now
+        return self.times[stage]
+
+
+def fit_events(
+    target: Target, params: FitParams, template: TetMesh | None = None
+) -> Generator[Event, None, FitResult]:
+    """Fit a template to ``target``; yields events, returns a :class:`FitResult`.
+
+    ``template`` overrides ``params.template`` (a mesh already in memory, e.g. a previous
+    frame's fit for a warm start; it is used as given, without placement).
+    """
+    if params.mode == "thesis":
+        from .thesis import thesis_events
+
+        return (yield from thesis_events(target, params, template))
+    return (yield from _default_events(target, params, template))
+
+
+def _default_events(target: Target, params: FitParams, given: TetMesh | None):
+    clock = _Clock()
+    L = target.length_scale
+    sigma = params.edge.sigma * L
+    dist = SurfaceDistance(target.surface)
+
+    # -- placement ------------------------------------------------------------------------
+    if given is None:
+        fine_ref = templates.load_template(params.template)
+        coarse_name = templates.coarse_companion(params.template) if params.flow.coarse else None
+        coarse_ref = templates.load_template(coarse_name) if coarse_name else None
+        A, b = placing_map(
+            mesh_moments(fine_ref), target.moments, params.placement.method, params.placement.scale
+        )
+        fine = fine_ref.with_points(apply_map(fine_ref.points, A, b))
+        coarse = (
+            None
+            if coarse_ref is None
+            else coarse_ref.with_points(apply_map(coarse_ref.points, A, b))
+        )
+    else:
+        fine, coarse = given, None
+    moving = coarse if coarse is not None else fine
+    arrays = {"points": fine.points, "tets": fine.tets, "facets": fine.boundary_facets()}
+    if coarse is not None:
+        arrays |= {
+            "coarse_points": coarse.points,
+            "coarse_tets": coarse.tets,
+            "coarse_facets": coarse.boundary_facets(),
+        }
+    clock.lap("placement")
+    yield Event(
+        "placement",
+        f"template {params.template}: {fine.n_points} vertices, {fine.n_tets} cells"
+        + (f"; flowing its {coarse.n_points}-vertex companion" if coarse is not None else ""),
+        progress=0.05,
+        arrays=arrays,
+        meta={"mesh": "fine", "coarse": coarse is not None},
+    )
+
+    # -- background fields ----------------------------------------------------------------
+    lo = np.minimum(target.surface.points.min(axis=0), moving.points.min(axis=0))
+    hi = np.maximum(target.surface.points.max(axis=0), moving.points.max(axis=0))
+    grid = BoxGrid.around(lo, hi, params.gvf.h * sigma, margin=params.gvf.margin * L)
+    bg = grid.mesh
+    clock.lap("background")
+    yield Event(
+        "background",
+        f"background grid {grid.shape[0]}x{grid.shape[1]}x{grid.shape[2]} cubes, "
+        f"{grid.n_points} vertices",
+        progress=0.08,
+        meta={"origin": grid.origin.tolist(), "h": grid.h, "shape": list(grid.shape)},
+    )
+    if params.distance.method == "exact":
+        g = dist.query(bg.points).distance
+    else:
+        g = solve_eikonal(bg, target.surface, beta=params.distance.eikonal_beta * grid.h).g
+    clock.lap("distance")
+    yield Event("distance", f"distance ({params.distance.method})", 0.15, arrays={"g": g})
+    f = edge_map(g, sigma, normalise=params.edge.normalise)
+    clock.lap("edge_map")
+    yield Event("edge_map", f"edge map, sigma = {sigma:.4g}", 0.17, arrays={"f": f})
+    gvf = solve_gvf(
+        bg,
+        f,
+        params.gvf.alpha,
+        fixed_boundary=grid.is_boundary_point,
+        method=params.gvf.method,
+        dt=params.gvf.dt * L**2,
+        max_steps=params.gvf.max_time_steps,
+    )
+    U = gvf.U
+    clock.lap("gvf")
+    yield Event("gvf", f"GVF ({params.gvf.method})", 0.25, arrays={"U": U})
+
+    # -- flow -----------------------------------------------------------------------------
+    def force(x: np.ndarray) -> np.ndarray:
+        return grid.interpolate(U, x)
+
+    def fit_of(x: np.ndarray) -> np.ndarray:
+        return dist.query(x).distance
+
+    level = "coarse" if coarse is not None else "fine"
+    flow = gvf_flow(moving, force, params.flow, sigma, fit_of)
+    history: list[dict] = []
+    while True:
+        try:
+            st = next(flow)
+        except StopIteration as stop:
+            outcome = stop.value
+            break
+        history.append(outcome_row := _step_row(st))
+        yield Event(
+            "flow",
+            f"flow step {st.step}: fit {st.fit_mean / L:.2e} L, min quality {st.quality.min():.3f}",
+            progress=0.25 + 0.45 * min(st.step / max(params.flow.max_steps, 1), 1.0),
+            step=st.step,
+            arrays={"points": st.points, "quality": st.quality},
+            scalars=outcome_row,
+            meta={"mesh": level},
+        )
+    clock.lap("flow")
+    log.info("flow stopped after %d steps: %s", outcome.steps, outcome.reason)
+
+    # -- carry the motion to the fine mesh, snap, relax -------------------------------------
+    if coarse is not None:
+        P = prolongation_matrix(coarse, fine.points)
+        flowed = fine.points + P @ (outcome.points - coarse.points)
+    else:
+        flowed = outcome.points
+    bnd = BoundaryTopology.of(fine)
+    xb = flowed[bnd.vertices]
+    if params.snap.enabled:
+        xb = dist.query(xb).closest
+        if params.snap.relax:
+            xb = relax_on_surface(
+                xb, bnd.local, lambda p: dist.query(p).closest, iterations=params.snap.relax
+            )
+    # The interior is solved once more from the undeformed template with the final boundary
+    # displacement: the quality the flow lost along the way need not stay.
+    points, ext_info = extend_in_increments(
+        fine.points,
+        fine.tets,
+        bnd.vertices,
+        xb,
+        increments=params.snap.increments,
+        p=params.flow.p,
+        model=_model(params),
+    )
+    mesh = fine.with_points(points)
+    q = mean_ratio(mesh.points, mesh.tets)
+    clock.lap("snap")
+    yield Event(
+        "snap",
+        f"snapped: min quality {q.min():.3f}, {int((q <= 0).sum())} inverted",
+        0.8,
+        arrays={"points": mesh.points, "quality": q},
+        meta={"mesh": "fine", **ext_info},
+    )
+
+    # -- quality optimisation -------------------------------------------------------------
+    free = np.ones(mesh.n_points, dtype=bool)
+    free[bnd.vertices] = False
+    if (q <= 0).any():
+        mesh = untangle(mesh, free)
+    if params.smooth.iterations:
+        mesh = smooth_quality(mesh, free, params.smooth.iterations)
+    q = mean_ratio(mesh.points, mesh.tets)
+    clock.lap("smooth")
+    yield Event(
+        "smooth",
+        f"optimised: min quality {q.min():.3f}, mean {q.mean():.3f}",
+        0.9,
+        arrays={"points": mesh.points, "quality": q},
+        meta={"mesh": "fine"},
+    )
+
+    result = _finish(mesh, q, target, dist, params, clock, outcome, history)
+    yield Event(
+        "done",
+        f"done: {result.report['quality']['inverted']} inverted, "
+        f"fit max {result.report['fit']['max_rel']:.2e} L",
+        1.0,
+        arrays={
+            "points": mesh.points,
+            "quality": q,
+            "fit_error": result.fit_error,
+            "facet_tags": result.facet_tags,
+        },
+        scalars=_summary_scalars(result.report),
+        meta={"mesh": "fine"},
+    )
+    return result
+
+
+def _model(params: FitParams) -> str:
+    return "elastic" if params.flow.interior == "elastic" else "harmonic"
+
+
+def _step_row(st) -> dict:
+    return {
+        "step": st.step,
+        "volume": st.volume,
+        "min_quality": float(st.quality.min()),
+        "mean_quality": float(st.quality.mean()),
+        "fit_mean": st.fit_mean,
+        "fit_max": st.fit_max,
+        "tau": st.tau,
+        "max_move": st.max_move,
+    }
+
+
+def tag_facets(mesh: TetMesh, facets: np.ndarray, target: Target, dist: SurfaceDistance):
+    """(b,) int32: the tag of the target face nearest to each facet's centroid."""
+    centroids = mesh.points[facets].mean(axis=1)
+    face = dist.query(centroids).face
+    return target.surface.face_tags[face].astype(np.int32)
+
+
+def _finish(mesh, q, target, dist, params, clock, outcome, history) -> FitResult:
+    facets = mesh.boundary_facets()
+    bverts = np.unique(facets)
+    d_b = dist.query(mesh.points[bverts]).distance
+    fit_error = np.full(mesh.n_points, np.nan)
+    fit_error[bverts] = d_b
+    tags = tag_facets(mesh, facets, target, dist)
+    report = fit_report(mesh, q, facets, d_b, target, dist, params, clock, outcome)
+    return FitResult(mesh, facets, tags, dict(target.markers), fit_error, q, report, history)
+
+
+def hausdorff(mesh: TetMesh, facets: np.ndarray, target: Target, dist: SurfaceDistance):
+    """Both one-sided Hausdorff distances between the mesh boundary and the target surface,
+    sampled at vertices and triangle centroids (``(mesh_to_target, target_to_mesh)``)."""
+    from .surface import Surface
+
+    bsurf = Surface(mesh.points, facets)
+    pts = np.concatenate([mesh.points[np.unique(facets)], bsurf.triangles.mean(axis=1)])
+    m2t = float(dist.query(pts).distance.max())
+    tsurf = target.surface
+    tpts = np.concatenate([tsurf.points, tsurf.triangles.mean(axis=1)])
+    t2m = float(SurfaceDistance(bsurf).query(tpts).distance.max())
+    return m2t, t2m
+
+
+def fit_report(mesh, q, facets, d_b, target, dist, params, clock, outcome) -> dict:
+    """The JSON-ready figures of a fit (lengths in file units and relative to ``L``)."""
+    from lvstudio import __version__
+
+    L = target.length_scale
+    m2t, t2m = hausdorff(mesh, facets, target, dist)
+    vol = mesh.volume
+    dih = np.degrees(dihedral_angles(mesh.points, mesh.tets).min())
+    return {
+        "version": __version__,
+        "parameters": params.flat(),
+        "target": target.describe(),
+        "mesh": {"n_points": mesh.n_points, "n_tets": mesh.n_tets, "n_facets": len(facets)},
+        "stages_s": dict(clock.times),
+        "flow": {"steps": outcome.steps, "stopped_because": outcome.reason},
+        "volume": {
+            "mesh": vol,
+            "target": target.volume,
+            "rel_error": (vol - target.volume) / target.volume,
+        },
+        "fit": {
+            "mean": float(d_b.mean()),
+            "max": float(d_b.max()),
+            "mean_rel": float(d_b.mean() / L),
+            "max_rel": float(d_b.max() / L),
+            "hausdorff_mesh_to_target": m2t,
+            "hausdorff_target_to_mesh": t2m,
+            "hausdorff_mesh_to_target_rel": m2t / L,
+            "hausdorff_target_to_mesh_rel": t2m / L,
+            "length_scale": L,
+        },
+        "quality": {
+            "min": float(q.min()),
+            "mean": float(q.mean()),
+            "p1": float(np.percentile(q, 1)),
+            "min_dihedral_deg": float(dih),
+            "inverted": int((q <= 0).sum()),
+        },
+    }
+
+
+def _summary_scalars(report: dict) -> dict:
+    return {
+        "volume": report["volume"]["mesh"],
+        "target_volume": report["volume"]["target"],
+        "min_quality": report["quality"]["min"],
+        "mean_quality": report["quality"]["mean"],
+        "fit_mean": report["fit"]["mean"],
+        "fit_max": report["fit"]["max"],
+        "inverted": float(report["quality"]["inverted"]),
+    }
+
+
+def check_valid(result: FitResult, allow_invalid: bool = False) -> None:
+    """Raise :class:`FitError` if the mesh has inverted cells (unless allowed), naming where."""
+    bad = np.flatnonzero(result.quality <= 0)
+    if len(bad) == 0 or allow_invalid:
+        return
+    c = result.mesh.points[result.mesh.tets[bad]].mean(axis=1)
+    L = result.report["fit"]["length_scale"]
+    where = ", ".join(f"({x:.4g}, {y:.4g}, {z:.4g})" for x, y, z in c[:3])
+    raise FitError(
+        f"the fitted mesh has {len(bad)} inverted cells (first at {where}; L = {L:.4g}); "
+        "no output written. Try other parameters or --allow-invalid to write it anyway"
+    )

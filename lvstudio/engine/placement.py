@@ -1,0 +1,111 @@
+"""Placing the template on the target: solid moments, length scale, and the placing map.
+
+The target's *inertia ellipsoid* -- the solid ellipsoid with the target's volume-weighted
+centroid and second moments -- is computed exactly from the closed surface (signed tetrahedra
+against the centroid, divergence theorem). Its semi-axes are ``sqrt(5 lambda_i)`` for the
+eigenvalues ``lambda_i`` of the covariance; for an ellipsoidal target it *is* the target.
+
+``L``, the target's length scale that makes every parameter scale-free, is the
+volume-equivalent diameter ``(6 V / pi)^(1/3)``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .surface import Surface
+from .tetmesh import TetMesh
+
+
+@dataclass(frozen=True)
+class SolidMoments:
+    """Volume, centroid and covariance of the solid a closed surface bounds.
+
+    Attributes
+    ----------
+    volume : float, in cubed length units.
+    centroid : (3,) float64.
+    covariance : (3, 3) float64, ``int (x - c)(x - c)^T dV / V``.
+    """
+
+    volume: float
+    centroid: np.ndarray
+    covariance: np.ndarray
+
+    @property
+    def length_scale(self) -> float:
+        """The volume-equivalent diameter ``(6 V / pi)^(1/3)``."""
+        return float((6.0 * abs(self.volume) / np.pi) ** (1.0 / 3.0))
+
+    @property
+    def axes(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(semi_axes (3,), directions (3, 3))`` of the inertia ellipsoid, longest first;
+        ``directions[:, i]`` is the unit axis of ``semi_axes[i]``, a right-handed frame."""
+        w, v = np.linalg.eigh(self.covariance)
+        order = np.argsort(w)[::-1]
+        w, v = w[order], v[:, order]
+        # Deterministic signs: the largest component of each axis is positive.
+        v = v * np.sign(v[np.argmax(np.abs(v), axis=0), np.arange(3)])
+        if np.linalg.det(v) < 0:
+            v[:, 2] = -v[:, 2]
+        return np.sqrt(5.0 * np.maximum(w, 0.0)), v
+
+
+def solid_moments(surface: Surface) -> SolidMoments:
+    """Exact moments of the solid bounded by a closed, outward-oriented ``surface``."""
+    origin = surface.points.mean(axis=0)
+    t = surface.triangles - origin  # (k, 3, 3): tetrahedra (origin, a, b, c)
+    a, b, c = t[:, 0], t[:, 1], t[:, 2]
+    vol6 = np.einsum("ij,ij->i", a, np.cross(b, c))
+    volume = vol6.sum() / 6.0
+    # First moment of tetrahedron (0, a, b, c): vol * (a + b + c) / 4.
+    centroid = (vol6[:, None] * (a + b + c)).sum(axis=0) / 24.0 / volume
+    # Second moment of (0, a, b, c): vol/20 * (sum_i x_i x_i^T + (sum_i x_i)(sum_i x_i)^T).
+    s = a + b + c
+    m2 = np.einsum("k,ki,kj->ij", vol6, s, s)
+    for x in (a, b, c):
+        m2 += np.einsum("k,ki,kj->ij", vol6, x, x)
+    second = m2 / 120.0  # vol6/6 * 1/20
+    cov = second / volume - np.outer(centroid, centroid)
+    return SolidMoments(float(volume), centroid + origin, cov)
+
+
+def mesh_moments(mesh: TetMesh) -> SolidMoments:
+    """The same moments for a tetrahedral mesh (sum over its cells)."""
+    x = mesh.points[mesh.tets]
+    vol = mesh.signed_volumes
+    cen = x.mean(axis=1)
+    volume = vol.sum()
+    centroid = (vol[:, None] * cen).sum(axis=0) / volume
+    d = x - centroid
+    s = d.sum(axis=1)
+    m2 = np.einsum("k,ki,kj->ij", vol, s, s) + np.einsum("k,kvi,kvj->ij", vol, d, d)
+    return SolidMoments(float(volume), centroid, m2 / 20.0 / volume)
+
+
+def placing_map(
+    template: SolidMoments, target: SolidMoments, method: str, scale: float = 1.0
+) -> tuple[np.ndarray, np.ndarray]:
+    """The affine map ``x -> A x + b`` that places the template on the target.
+
+    ``"inertia"`` maps the template's inertia ellipsoid onto the target's (centroids, principal
+    axes and semi-axes); ``"none"`` is the identity (the thesis's validation keeps the unit ball
+    where it is). ``scale`` multiplies the placed size about the target's centroid.
+
+    Returns ``(A (3, 3), b (3,))``.
+    """
+    if method == "none":
+        return np.eye(3) * scale, np.zeros(3)
+    if method != "inertia":
+        raise ValueError(f"placement method {method!r} is not an affine placement")
+    sa_t, ax_t = template.axes
+    sa, ax = target.axes
+    A = ax @ np.diag(scale * sa / sa_t) @ ax_t.T
+    return A, target.centroid - A @ template.centroid
+
+
+def apply_map(points: np.ndarray, A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``points (n, 3)`` mapped by ``x -> A x + b``."""
+    return points @ A.T + b
