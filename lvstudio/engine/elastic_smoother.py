@@ -198,7 +198,8 @@ class ElasticSmoother:
         volume-equivalent size (:func:`volume_equivalent_h0`), for which ``det B = 1`` in every
         cell so the initial stress only measures shape. Unicorn's demos pass each cell's
         longest edge (:func:`~lvstudio.engine.tetmesh.cell_diameters`), which makes an
-        equilateral cell ``B = I / 3``: a uniform tension that shrinks the mesh when the boundary is free.
+        equilateral cell ``B = I / 3``: a uniform tension that shrinks the mesh when the
+        boundary is free.
     fixed : (n,) bool, vertices held at ``U = 0``. Default: the boundary vertices (Unicorn).
     force : ``force(points (n, 3)) -> (n, 3)``, the external force at the current positions
         (P1, entering as ``(ff, v)``). Default: none.

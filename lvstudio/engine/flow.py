@@ -83,6 +83,17 @@ class BoundaryTopology:
                 n[:, d] += np.bincount(self.local[:, k], c[:, d], minlength=len(xb))
         return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
 
+    def enclosed_volume(self, xb: np.ndarray) -> float:
+        """Volume enclosed by the boundary at positions ``xb`` (divergence theorem)."""
+        t = xb[self.local] - xb.mean(axis=0)
+        return float(np.einsum("ij,ij->", t[:, 0], np.cross(t[:, 1], t[:, 2])) / 6.0)
+
+    def area(self, xb: np.ndarray) -> float:
+        t = xb[self.local]
+        return float(
+            0.5 * np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1).sum()
+        )
+
     def mean_edge(self, xb: np.ndarray) -> float:
         """Mean boundary edge length at positions ``xb``."""
         t = xb[self.local]
@@ -144,7 +155,7 @@ def gvf_flow(
     x = mesh.points.copy()
     volume = mesh.volume
     tau_max = 0.5 * sigma**2
-    best_fit, since_best = np.inf, 0
+    best_fit, best_x, best_step, since_best = np.inf, x, 0, 0
     history: list[dict] = []
     for step in range(1, params.max_steps + 1):
         xb = x[bnd.vertices]
@@ -185,11 +196,14 @@ def gvf_flow(
             return FlowOutcome(x, step, "relative volume change below volume_tol", history)
         if fit is not None:
             if fit_mean < best_fit * (1 - 1e-2):
-                best_fit, since_best = fit_mean, 0
+                best_fit, best_x, best_step, since_best = fit_mean, x, step, 0
             else:
                 since_best += 1
                 if since_best >= params.stagnation:
-                    return FlowOutcome(x, step, "fit error stagnated", history)
+                    # The GVF's equilibrium lies a little off the target (its smoothing pulls
+                    # towards the concave side), so the flow can pass its best fit: keep that.
+                    reason = f"fit error stagnated; kept step {best_step}, the best fit"
+                    return FlowOutcome(best_x, step, reason, history)
     return FlowOutcome(x, params.max_steps, "step limit", history)
 
 

@@ -137,6 +137,12 @@ class SnapParams:
     relax: int = _p(
         10, "tangential relaxation passes of the boundary on the target surface", "", 0, 1000
     )
+    volume_match: bool = _p(
+        True,
+        "offset the snapped boundary along its normals so the mesh encloses the target's "
+        "volume (a polyhedron inscribed in a curved surface is smaller; the offset is "
+        "reported and is a small fraction of an edge)",
+    )
 
 
 @dataclass(frozen=True)

@@ -206,14 +206,14 @@ def _default_events(target: Target, params: FitParams, given: TetMesh | None):
         except StopIteration as stop:
             outcome = stop.value
             break
-        history.append(outcome_row := _step_row(st))
+        history.append(row := _step_row(st))
         yield Event(
             "flow",
             f"flow step {st.step}: fit {st.fit_mean / L:.2e} L, min quality {st.quality.min():.3f}",
             progress=0.25 + 0.45 * min(st.step / max(params.flow.max_steps, 1), 1.0),
             step=st.step,
             arrays={"points": st.points, "quality": st.quality},
-            scalars=outcome_row,
+            scalars={k: v for k, v in row.items() if k != "stage"},
             meta={"mesh": level},
         )
     clock.lap("flow")
@@ -233,6 +233,11 @@ def _default_events(target: Target, params: FitParams, given: TetMesh | None):
             xb = relax_on_surface(
                 xb, bnd.local, lambda p: dist.query(p).closest, iterations=params.snap.relax
             )
+    offset = 0.0
+    if params.snap.enabled and params.snap.volume_match:
+        # One Newton step on V(xb + delta n) = V_target: dV/d(delta) = area.
+        offset = (target.volume - bnd.enclosed_volume(xb)) / bnd.area(xb)
+        xb = xb + offset * bnd.normals(xb)
     # The interior is solved once more from the undeformed template with the final boundary
     # displacement: the quality the flow lost along the way need not stay.
     points, ext_info = extend_in_increments(
@@ -246,13 +251,14 @@ def _default_events(target: Target, params: FitParams, given: TetMesh | None):
     )
     mesh = fine.with_points(points)
     q = mean_ratio(mesh.points, mesh.tets)
+    history.append(_stage_row("snap", len(history) + 1, mesh, q, bnd, fit_of))
     clock.lap("snap")
     yield Event(
         "snap",
         f"snapped: min quality {q.min():.3f}, {int((q <= 0).sum())} inverted",
         0.8,
         arrays={"points": mesh.points, "quality": q},
-        meta={"mesh": "fine", **ext_info},
+        meta={"mesh": "fine", "volume_offset": offset, **ext_info},
     )
 
     # -- quality optimisation -------------------------------------------------------------
@@ -263,6 +269,7 @@ def _default_events(target: Target, params: FitParams, given: TetMesh | None):
     if params.smooth.iterations:
         mesh = smooth_quality(mesh, free, params.smooth.iterations)
     q = mean_ratio(mesh.points, mesh.tets)
+    history.append(_stage_row("smooth", len(history) + 1, mesh, q, bnd, fit_of))
     clock.lap("smooth")
     yield Event(
         "smooth",
@@ -273,6 +280,7 @@ def _default_events(target: Target, params: FitParams, given: TetMesh | None):
     )
 
     result = _finish(mesh, q, target, dist, params, clock, outcome, history)
+    result.report["snap"] = {"volume_offset": offset, "volume_offset_rel": offset / L, **ext_info}
     yield Event(
         "done",
         f"done: {result.report['quality']['inverted']} inverted, "
@@ -294,8 +302,25 @@ def _model(params: FitParams) -> str:
     return "elastic" if params.flow.interior == "elastic" else "harmonic"
 
 
+def _stage_row(stage, step, mesh, q, bnd, fit_of) -> dict:
+    """A history row for a stage that is not a flow step (snap, smooth)."""
+    d = fit_of(mesh.points[bnd.vertices])
+    return {
+        "stage": stage,
+        "step": step,
+        "volume": mesh.volume,
+        "min_quality": float(q.min()),
+        "mean_quality": float(q.mean()),
+        "fit_mean": float(d.mean()),
+        "fit_max": float(d.max()),
+        "tau": float("nan"),
+        "max_move": float("nan"),
+    }
+
+
 def _step_row(st) -> dict:
     return {
+        "stage": "flow",
         "step": st.step,
         "volume": st.volume,
         "min_quality": float(st.quality.min()),
