@@ -156,6 +156,8 @@ def gvf_flow(
     volume = mesh.volume
     tau_max = 0.5 * sigma**2
     best_fit, best_x, best_step, since_best = np.inf, x, 0, 0
+    if fit is not None:  # a well-placed template may already fit better than the flow can
+        best_fit = float(fit(x[bnd.vertices]).mean())
     history: list[dict] = []
     for step in range(1, params.max_steps + 1):
         xb = x[bnd.vertices]

@@ -261,10 +261,22 @@ def _default_events(target: Target, params: FitParams, given: TetMesh | None):
         meta={"mesh": "fine", "volume_offset": offset, **ext_info},
     )
 
-    # -- quality optimisation -------------------------------------------------------------
+    extra = {"snap": {"volume_offset": offset, "volume_offset_rel": offset / L, **ext_info}}
+    return (yield from finish_events(mesh, target, dist, params, clock, outcome, history, extra))
+
+
+def finish_events(mesh, target, dist, params, clock, outcome, history, extra=None):
+    """The common end of every fit: untangle if needed, optimise quality with the boundary
+    fixed, tag the facets, measure; yields the ``smooth`` and ``done`` events and returns the
+    :class:`FitResult`."""
+    bnd = BoundaryTopology.of(mesh)
+
+    def fit_of(x: np.ndarray) -> np.ndarray:
+        return dist.query(x).distance
+
     free = np.ones(mesh.n_points, dtype=bool)
     free[bnd.vertices] = False
-    if (q <= 0).any():
+    if (mean_ratio(mesh.points, mesh.tets) <= 0).any():
         mesh = untangle(mesh, free)
     if params.smooth.iterations:
         mesh = smooth_quality(mesh, free, params.smooth.iterations)
@@ -280,7 +292,7 @@ def _default_events(target: Target, params: FitParams, given: TetMesh | None):
     )
 
     result = _finish(mesh, q, target, dist, params, clock, outcome, history)
-    result.report["snap"] = {"volume_offset": offset, "volume_offset_rel": offset / L, **ext_info}
+    result.report |= extra or {}
     yield Event(
         "done",
         f"done: {result.report['quality']['inverted']} inverted, "
