@@ -20,6 +20,7 @@ from pathlib import Path
 
 from threadpoolctl import threadpool_limits
 
+from .engine.errors import InputError
 from .engine.events import Event, run_to_end
 from .engine.params import FitParams, resolve
 from .engine.pipeline import FitResult, check_valid, fit_events
@@ -32,6 +33,7 @@ __all__ = [
     "FitParams",
     "FitResult",
     "Target",
+    "check_output",
     "file_sha256",
     "fit",
     "fit_file",
@@ -107,6 +109,24 @@ def fit(
     return result
 
 
+def check_output(path: str | os.PathLike, inputs: Sequence[str | os.PathLike] = ()) -> Path:
+    """Fail before any work if ``path`` cannot be written: unknown format, an input file, or
+    no writable folder to create it in. Returns it as a :class:`Path`."""
+    from .engine.writers import format_of
+
+    path = Path(path)
+    for f in inputs:
+        if Path(f).resolve() == path.resolve():
+            raise InputError(f"{path}: the output would overwrite the input file")
+    format_of(path)
+    folder = path.parent.resolve()
+    while not folder.exists():
+        folder = folder.parent
+    if not folder.is_dir() or not os.access(folder, os.W_OK):
+        raise InputError(f"{path}: cannot create it ({folder} is not a writable folder)")
+    return path
+
+
 def output_paths(mesh_path: str | os.PathLike) -> dict[str, Path]:
     """Where :func:`write_fit` puts the report and the plot for a mesh path."""
     p = Path(mesh_path)
@@ -130,7 +150,11 @@ def write_fit(
     from .engine.plots import plot_history
     from .engine.writers import write_report, write_volume_mesh
 
-    where = output_paths(path)
+    where = output_paths(check_output(path, inputs))
+    try:
+        where["mesh"].parent.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise InputError(f"{path}: cannot create its folder: {err.strerror}") from None
     forbid = tuple(inputs)
     written = write_volume_mesh(
         where["mesh"],
@@ -178,6 +202,7 @@ def fit_file(
     The report records the input's SHA-256, the selection, every parameter and the version,
     so that a later run can tell whether this output is up to date (``--resume``).
     """
+    check_output(output_path, (input_path,))
     params = params or FitParams()
     result = fit(
         input_path,

@@ -40,9 +40,6 @@ def add_parser(sub) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from lvstudio.api import fit_file
-    from lvstudio.engine.writers import format_of
-
-    format_of(args.output)  # an unknown extension fails before minutes of work
     params = params_from_args(args)
     faces = args.faces
     with progress_bar(not args.quiet, desc=args.input.name) as on_event:

@@ -41,7 +41,6 @@ from pathlib import Path
 
 import meshio
 import numpy as np
-import trimesh
 
 from .atomic import atomic_path
 from .errors import InputError, LVStudioError
@@ -207,6 +206,8 @@ def _as_int32(values: np.ndarray, path, name: str) -> np.ndarray:
 
 
 def _read_stl(path) -> PolyData:
+    import trimesh  # only here: importing it costs 0.4 s that OFF/VTK users need not pay
+
     mesh = trimesh.load(path, process=False, force="mesh")
     # STL repeats each corner per triangle: merge exact duplicates, numbered by first use.
     unique, first, inverse = np.unique(
@@ -220,6 +221,8 @@ def _read_stl(path) -> PolyData:
 
 
 def _read_ply(path) -> PolyData:
+    import trimesh
+
     mesh = trimesh.load(path, process=False, force="mesh")
     raw = mesh.metadata.get("_ply_raw", {}).get("face", {})
     cell_data = {}
@@ -240,6 +243,8 @@ def _read_ply(path) -> PolyData:
 
 
 def _read_obj(path) -> PolyData:
+    import trimesh
+
     mesh = trimesh.load(path, process=False, force="mesh", group_material=False)
     lines = read_input(path).splitlines()
     n_points = sum(line.startswith(b"v ") for line in lines)
@@ -330,6 +335,8 @@ def _write_meshio(module):
 
 def _write_trimesh(file_type: str):
     def write(tmp: Path, surface: Surface, cell_data, comments) -> None:
+        import trimesh
+
         mesh = trimesh.Trimesh(surface.points, surface.faces, process=False)
         if file_type == "ply":
             mesh.face_attributes.update(cell_data)
