@@ -127,6 +127,21 @@ class SnapParams:
     """Stage 9: boundary vertices to their closest points on the target, interior relaxed."""
 
     enabled: bool = _p(True, "snap the boundary onto the target after the flow")
+    cover: int = _p(
+        0,
+        "iterations of the two-way boundary fit before the snap, which makes the mesh cover "
+        "parts of the target no template vertex is nearest to (0: closest-point snap only)",
+        "",
+        0,
+        1000,
+    )
+    smoothness: float = _p(
+        1.0,
+        "membrane weight of the two-way boundary fit (larger: stiffer, smoother)",
+        "",
+        1e-3,
+        1e3,
+    )
     increments: int = _p(
         2,
         "the snap's interior motion is done in this many increments with updated weights",

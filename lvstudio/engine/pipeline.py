@@ -50,6 +50,7 @@ from .locate import prolongation_matrix
 from .optimize import relax_on_surface, smooth_quality, untangle
 from .params import FitParams
 from .placement import apply_map, mesh_moments, placing_map
+from .surface_fit import fit_boundary
 from .target import Target
 from .tetmesh import TetMesh, dihedral_angles, mean_ratio
 
@@ -228,6 +229,17 @@ def _default_events(target: Target, params: FitParams, given: TetMesh | None):
     bnd = BoundaryTopology.of(fine)
     xb = flowed[bnd.vertices]
     if params.snap.enabled:
+        if params.snap.cover:
+            xb, cover_info = fit_boundary(
+                xb,
+                bnd.local,
+                bnd.umbrella,
+                target.surface,
+                dist,
+                iterations=params.snap.cover,
+                smoothness=params.snap.smoothness,
+            )
+            log.info("two-way fit: coverage %s", cover_info.coverage)
         xb = dist.query(xb).closest
         if params.snap.relax:
             xb = relax_on_surface(

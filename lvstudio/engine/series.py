@@ -32,7 +32,7 @@ from .extension import extend_in_increments
 from .flow import BoundaryTopology, FlowOutcome
 from .params import FitParams
 from .pipeline import FitResult, _Clock, finish_events
-from .surface import Surface
+from .surface import Surface, barycentric
 from .target import Target
 
 
@@ -133,24 +133,6 @@ class Anchors:
         """(nb, 3): the anchored points on another frame's target (same connectivity)."""
         tri = target.surface.triangles[self.faces]
         return np.einsum("qi,qid->qd", self.bary, tri)
-
-
-def barycentric(p: np.ndarray, tri: np.ndarray) -> np.ndarray:
-    """(q, 3) barycentric coordinates of points ``p (q, 3)`` in triangles ``tri (q, 3, 3)``
-    (least squares in the triangle's plane; clamped to the triangle and renormalised)."""
-    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
-    v0, v1, v2 = b - a, c - a, p - a
-    d00 = np.einsum("ij,ij->i", v0, v0)
-    d01 = np.einsum("ij,ij->i", v0, v1)
-    d11 = np.einsum("ij,ij->i", v1, v1)
-    d20 = np.einsum("ij,ij->i", v2, v0)
-    d21 = np.einsum("ij,ij->i", v2, v1)
-    den = d00 * d11 - d01 * d01
-    with np.errstate(divide="ignore", invalid="ignore"):
-        v = np.where(den > 0, (d11 * d20 - d01 * d21) / den, 1 / 3)
-        w = np.where(den > 0, (d00 * d21 - d01 * d20) / den, 1 / 3)
-    bary = np.clip(np.stack([1 - v - w, v, w], axis=1), 0.0, 1.0)
-    return bary / bary.sum(axis=1, keepdims=True)
 
 
 def follow_events(reference: FitResult, anchors: Anchors, target: Target, params: FitParams):

@@ -115,3 +115,21 @@ class Surface:
     def diagonal(self) -> float:
         """Length of the bounding-box diagonal, the scale of relative tolerances."""
         return float(np.linalg.norm(np.ptp(self.points, axis=0))) if self.n_points else 0.0
+
+
+def barycentric(p: np.ndarray, tri: np.ndarray) -> np.ndarray:
+    """(q, 3) barycentric coordinates of points ``p (q, 3)`` in triangles ``tri (q, 3, 3)``
+    (least squares in the triangle's plane; clamped to the triangle and renormalised)."""
+    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
+    v0, v1, v2 = b - a, c - a, p - a
+    d00 = np.einsum("ij,ij->i", v0, v0)
+    d01 = np.einsum("ij,ij->i", v0, v1)
+    d11 = np.einsum("ij,ij->i", v1, v1)
+    d20 = np.einsum("ij,ij->i", v2, v0)
+    d21 = np.einsum("ij,ij->i", v2, v1)
+    den = d00 * d11 - d01 * d01
+    with np.errstate(divide="ignore", invalid="ignore"):
+        v = np.where(den > 0, (d11 * d20 - d01 * d21) / den, 1 / 3)
+        w = np.where(den > 0, (d00 * d21 - d01 * d20) / den, 1 / 3)
+    bary = np.clip(np.stack([1 - v - w, v, w], axis=1), 0.0, 1.0)
+    return bary / bary.sum(axis=1, keepdims=True)
