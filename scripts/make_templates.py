@@ -1,17 +1,27 @@
-"""Make the template unit balls shipped in ``assets/templates/``.
+"""Make the template meshes shipped in ``assets/templates/``: the unit ball and prolate spheroids.
 
-Each template is a gmsh mesh of the OCC unit sphere (Delaunay, with gmsh's and Netgen's
-optimisers), refined once with :func:`lvstudio.engine.refine.refine_ball` (boundary midpoints
-pushed onto the sphere, then our quality optimiser with the boundary sliding on it), renumbered
-by reverse Cuthill–McKee, and saved with :func:`lvstudio.engine.templates.save_template`.
-Refining a coarser gmsh ball gave clearly better cells than meshing at the final size
-(``--compare`` prints the table). gmsh is a benchmark-only dependency: only this script
-imports it. The output is deterministic (one thread, fixed seeds).
+For each shape of :data:`lvstudio.engine.templates.SHAPES` (semi-axes ``(k, 1, 1) / k^(1/3)``):
+
+- ``<shape>-3.8k``: a gmsh mesh of the OCC unit sphere, dilated to the spheroid (Delaunay, with
+  gmsh's and Netgen's optimisers), boundary vertices put on the analytic spheroid, our quality
+  optimiser with the boundary sliding on it, then refined once with
+  :func:`lvstudio.engine.templates.refine_spheroid` and renumbered by reverse Cuthill–McKee.
+  Refining a coarser gmsh mesh gave clearly better cells than meshing at the final size
+  (``--compare`` prints the table).
+- ``<shape>-27.6k``: ``<shape>-3.8k`` refined once more, *nested* in it: its numbering is
+  :func:`lvstudio.engine.refine.refine_uniform`'s and its ``edge_parents`` are stored with it.
+  For the ball this replaced the refinement of a separate coarse gmsh ball, with better cells
+  (``--compare``).
+
+Saved with :func:`lvstudio.engine.templates.save_template`. gmsh is a benchmark-only dependency:
+only this script imports it. The output is deterministic (one thread, fixed seeds).
 
 Usage::
 
     python scripts/make_templates.py            # writes assets/templates/*.npz
+    python scripts/make_templates.py ball       # only some shapes
     python scripts/make_templates.py --compare  # the mesher options behind the choice
+    python scripts/make_templates.py --stretch  # placement stretch: ball vs spheroids
 """
 
 from __future__ import annotations
@@ -32,28 +42,45 @@ sys.path.insert(0, str(ROOT))
 from lvstudio.engine.optimize import smooth_quality  # noqa: E402
 from lvstudio.engine.refine import refine_ball  # noqa: E402
 from lvstudio.engine.templates import (  # noqa: E402
+    SHAPES,
     TEMPLATE_FILES,
     clear_cache,
     load_template,
+    refine_spheroid,
     save_template,
+    semi_axes,
+    spheroid_projector,
 )
 from lvstudio.engine.tetmesh import TetMesh  # noqa: E402
 
-#: name -> (gmsh mesh size of the coarse ball, gmsh 2D algorithm); sizes chosen so that the
-#: refined balls land on the thesis's 3,827 and 27,593 vertices (gmsh's counts jump with h).
-RECIPES = {"ball-3.8k": (0.213, 5), "ball-27.6k": (0.0985, 6)}
+#: shape -> (gmsh mesh size of the coarse mesh, gmsh 2D algorithm); chosen among h = 0.205 to
+#: 0.225 and algorithms 5 (Delaunay) / 6 (Frontal-Delaunay) for the best minimum quality of the
+#: 3.8k template with ~3.8k-4k vertices (gmsh's counts jump with h; algorithm 6 fails on the
+#: k = 3 surface).
+RECIPES = {
+    "ball": (0.213, 5),
+    "prolate1.5": (0.213, 5),
+    "prolate2": (0.213, 6),
+    "prolate2.5": (0.213, 5),
+    "prolate3": (0.213, 5),
+}
+#: Optimisation sweeps for the shipped templates (the optimiser stops earlier once converged).
+ITERATIONS = 20
 
 
-def gmsh_ball(h, algorithm=6, algorithm3d=1, optimize=True, netgen=True) -> TetMesh:
-    """A gmsh tetrahedral mesh of the unit ball with uniform size ``h``."""
+def gmsh_spheroid(axes, h, algorithm=6, algorithm3d=1, optimize=True, netgen=True) -> TetMesh:
+    """A gmsh tetrahedral mesh of the centred ellipsoid ``axes (3,)`` with uniform size ``h``,
+    its boundary vertices on the analytic ellipsoid."""
     import gmsh
 
     gmsh.initialize()
     try:
         gmsh.option.setNumber("General.Terminal", 0)
         gmsh.option.setNumber("General.NumThreads", 1)
-        gmsh.model.add("ball")
-        gmsh.model.occ.addSphere(0.0, 0.0, 0.0, 1.0)
+        gmsh.model.add("spheroid")
+        tag = gmsh.model.occ.addSphere(0.0, 0.0, 0.0, 1.0)
+        if not np.all(np.asarray(axes) == 1.0):
+            gmsh.model.occ.dilate([(3, tag)], 0.0, 0.0, 0.0, *axes)
         gmsh.model.occ.synchronize()
         for key, value in [
             ("Mesh.MeshSizeMin", h),
@@ -71,6 +98,8 @@ def gmsh_ball(h, algorithm=6, algorithm3d=1, optimize=True, netgen=True) -> TetM
         _, conn = gmsh.model.mesh.getElementsByType(4)
     finally:
         gmsh.finalize()
+    if not len(conn):
+        raise RuntimeError(f"gmsh made no tetrahedra for axes {axes}, h={h}, 2D algo {algorithm}")
     index = np.zeros(int(tags.max()) + 1, dtype=np.int64)
     index[tags.astype(np.int64)] = np.arange(len(tags))
     tets = index[conn.astype(np.int64).reshape(-1, 4)]
@@ -79,24 +108,16 @@ def gmsh_ball(h, algorithm=6, algorithm3d=1, optimize=True, netgen=True) -> TetM
     tets = tets.reshape(-1, 4)
     neg = TetMesh(points, tets).signed_volumes < 0
     tets[neg] = tets[neg][:, [1, 0, 2, 3]]
-    return _on_sphere(TetMesh(points, tets))
-
-
-def _on_sphere(mesh: TetMesh) -> TetMesh:
-    points = mesh.points.copy()
+    mesh = TetMesh(points, tets)
     b = mesh.boundary_vertices()
-    points[b] /= np.linalg.norm(points[b], axis=1, keepdims=True)
+    points[b] = spheroid_projector(axes)(points[b])
     return mesh.with_points(points)
 
 
-def _onto_sphere(p: np.ndarray) -> np.ndarray:
-    return p / np.linalg.norm(p, axis=1, keepdims=True)
-
-
-def optimised(mesh: TetMesh) -> TetMesh:
-    """Our optimiser on a gmsh ball, boundary sliding on the sphere."""
+def optimised(mesh: TetMesh, axes) -> TetMesh:
+    """Our optimiser on a gmsh mesh, boundary sliding on the ellipsoid."""
     free = np.ones(mesh.n_points, dtype=bool)
-    return smooth_quality(mesh, free, iterations=20, project=_onto_sphere)
+    return smooth_quality(mesh, free, iterations=ITERATIONS, project=spheroid_projector(axes))
 
 
 def renumbered(mesh: TetMesh) -> TetMesh:
@@ -116,15 +137,23 @@ def renumbered(mesh: TetMesh) -> TetMesh:
     return TetMesh(mesh.points[perm], tets)
 
 
-def make(name: str) -> TetMesh:
-    h, algorithm = RECIPES[name]
-    coarse = optimised(gmsh_ball(h, algorithm))
-    return renumbered(refine_ball(coarse, iterations=20))
+def make_coarse(shape: str) -> TetMesh:
+    """The 3.8k-class template of ``shape``."""
+    h, algorithm = RECIPES[shape]
+    axes = semi_axes(shape)
+    mesh = optimised(gmsh_spheroid(axes, h, algorithm), axes)
+    return renumbered(refine_spheroid(mesh, axes, iterations=ITERATIONS).mesh)
 
 
-def stats(mesh: TetMesh) -> str:
+def make_fine(shape: str, coarse: TetMesh):
+    """The 27.6k-class template of ``shape``: the refinement of its 3.8k-class ``coarse``."""
+    return refine_spheroid(coarse, semi_axes(shape), iterations=ITERATIONS)
+
+
+def stats(mesh: TetMesh, axes=(1.0, 1.0, 1.0)) -> str:
     q = mesh.quality()
-    r = np.linalg.norm(mesh.points[mesh.boundary_vertices()], axis=1)
+    p = mesh.points[mesh.boundary_vertices()] / np.asarray(axes)
+    r = np.sqrt(np.einsum("ij,ij->i", p, p))
     return (
         f"{mesh.n_points:>7} {mesh.n_tets:>8} {q.min():>7.4f} {q.mean():>7.4f} "
         f"{mesh.min_dihedral_degrees():>7.2f} {mesh.volume:>9.5f} {np.abs(r - 1).max():>8.1e}"
@@ -138,7 +167,9 @@ HEADER = (
 
 
 def compare() -> None:
-    """Print the mesher options tried, at the 3.8k and 27.6k sizes."""
+    """Print the mesher options tried for the ball, at the 3.8k and 27.6k sizes, and the
+    27.6k ball before (refined from its own coarse gmsh ball) and after (nested) the change."""
+    ball = (1.0, 1.0, 1.0)
     variants = [
         ("gmsh Delaunay + Optimize", {"algorithm3d": 1, "netgen": False}),
         ("gmsh HXT + Optimize", {"algorithm3d": 10, "netgen": False}),
@@ -148,36 +179,77 @@ def compare() -> None:
     for size, h in (("3.8k", 0.0998), ("27.6k", 0.0487)):
         for label, kw in variants:
             t = time.perf_counter()
-            m = gmsh_ball(h, **kw)
+            m = gmsh_spheroid(ball, h, **kw)
             label_t = f"{size} {label} ({time.perf_counter() - t:.1f} s)"
             print(f"{label_t:<52} {stats(m)}")
             if kw["netgen"]:
-                print(f"{size + ' ... + ours (sliding boundary)':<52} {stats(optimised(m))}")
-        name = f"ball-{size}"
-        print(f"{size + ' refine_ball(coarse gmsh) (shipped)':<52} {stats(make(name))}")
+                print(f"{size + ' ... + ours (sliding boundary)':<52} {stats(optimised(m, ball))}")
+    coarse = make_coarse("ball")
+    print(f"{'3.8k refine(gmsh h=0.213) (shipped)':<52} {stats(coarse)}")
+    old = refine_ball(optimised(gmsh_spheroid(ball, 0.0985, 6), ball), iterations=ITERATIONS)
+    print(f"{'27.6k refine(gmsh h=0.0985) (before)':<52} {stats(old)}")
+    nested = make_fine("ball", coarse).mesh
+    print(f"{'27.6k refine(ball-3.8k) (shipped, nested)':<52} {stats(nested)}")
+    old200 = refine_ball(old)
+    print(f"{'200k refine(27.6k before) (before)':<52} {stats(old200)}")
+    print(f"{'200k refine(27.6k nested) (now)':<52} {stats(load_template('ball-200k'))}")
+
+
+def stretch() -> None:
+    """Mean and minimum quality of each 27.6k template placed by an affine map on spheroids of
+    aspect ratio r (what the inertia placement does before the fit moves any vertex)."""
+    names = [f"{s}-27.6k" for s in SHAPES]
+    print(f"{'aspect':>6} " + " ".join(f"{n:>22}" for n in names))
+    for r in (1.0, 1.1, 1.2, 1.25, 1.3, 1.4, 1.5, 1.75, 2.0, 2.25, 2.5, 2.75, 3.0, 3.5):
+        cells = []
+        for name in names:
+            m = load_template(name)
+            scale = semi_axes("ball") * np.array([r, 1.0, 1.0]) / np.cbrt(r)
+            q = m.with_points(m.points * scale / semi_axes(name.rsplit("-", 1)[0])).quality()
+            cells.append(f"{q.mean():.4f} / {q.min():.4f}")
+        print(f"{r:>6.2f} " + " ".join(f"{c:>22}" for c in cells))
 
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("shapes", nargs="*", help=f"some of {', '.join(SHAPES)} (default: all)")
     parser.add_argument("--compare", action="store_true", help="print the options, write nothing")
+    parser.add_argument("--stretch", action="store_true", help="print placement stretch losses")
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT)
     args = parser.parse_args(argv)
+    unknown = sorted(set(args.shapes) - set(SHAPES))
+    if unknown:
+        parser.error(f"unknown shape(s) {', '.join(unknown)} (known: {', '.join(SHAPES)})")
     if args.compare:
         compare()
         return
+    if args.stretch:
+        stretch()
+        return
     args.out = args.out.resolve()
     args.out.mkdir(parents=True, exist_ok=True)
-    print(f"{'template':<12} {HEADER} {'bytes':>9} {'load ms':>8}")
-    for name in RECIPES:
-        mesh = make(name)
-        path = args.out / TEMPLATE_FILES[name]
-        save_template(mesh, path)
+    print(f"{'template':<17} {HEADER} {'bytes':>9} {'load ms':>8} {'make s':>7}")
+    for shape in args.shapes or SHAPES:
         t = time.perf_counter()
-        # Timed as the built-in template (assets/templates), else as a user's file.
-        clear_cache()
-        load_template(name if path.parent == DEFAULT_OUT else path)
-        ms = 1e3 * (time.perf_counter() - t)
-        print(f"{name:<12} {stats(mesh)} {path.stat().st_size:>9} {ms:>8.1f}")
+        coarse = make_coarse(shape)
+        made = [(coarse, None, time.perf_counter() - t)]
+        t = time.perf_counter()
+        ref = make_fine(shape, coarse)
+        made.append((ref.mesh, ref.edge_parents, time.perf_counter() - t))
+        for (mesh, edge_parents, seconds), size in zip(made, ("3.8k", "27.6k"), strict=True):
+            name = f"{shape}-{size}"
+            path = args.out / TEMPLATE_FILES[name]
+            save_template(mesh, path, edge_parents=edge_parents)
+            t = time.perf_counter()
+            # Timed as the built-in template (assets/templates), else as a user's file.
+            clear_cache()
+            load_template(name if path.parent == DEFAULT_OUT else path)
+            ms = 1e3 * (time.perf_counter() - t)
+            print(
+                f"{name:<17} {stats(mesh, semi_axes(shape))} {path.stat().st_size:>9} "
+                f"{ms:>8.1f} {seconds:>7.1f}",
+                flush=True,
+            )
 
 
 if __name__ == "__main__":

@@ -148,7 +148,10 @@ def extend_in_increments(
         h = min(step, 1.0 - done)
         for _ in range(max_subdivisions + 1):
             d_fixed = start + (done + h) * total - x[fixed]
-            d = ext.solve(x, d_fixed)
+            # A fresh multigrid setup per increment: the weights change too much between
+            # increments for the last one's hierarchy to precondition well (measured: 10 ->
+            # 22 -> 62 CG iterations when reused, against ~10 with a 0.15 s setup).
+            d = ext.solve(x, d_fixed, reuse=False)
             trial = x + d
             if min_quality(trial, tets) > 0 or h <= step / 2**max_subdivisions:
                 break

@@ -127,6 +127,15 @@ class SnapParams:
     """Stage 9: boundary vertices to their closest points on the target, interior relaxed."""
 
     enabled: bool = _p(True, "snap the boundary onto the target after the flow")
+    method: str = _p(
+        "sphere",
+        "how the boundary reaches the target: a fold-free map through a sphere with rims laid "
+        "along mesh edges (feature-aware), or each vertex to its closest target point",
+        choices=("sphere", "closest"),
+    )
+    equalise: int = _p(
+        30, "area-equalising iterations of the target's sphere (sphere method)", "", 0, 10_000
+    )
     cover: int = _p(
         0,
         "iterations of the two-way boundary fit before the snap, which makes the mesh cover "
@@ -176,7 +185,13 @@ class FitParams:
         "default: LV Studio's method; thesis: the thesis's Algorithm 2 as written",
         choices=("default", "thesis"),
     )
-    template: str = _p("27.6k", "template: 3.8k, 27.6k, 200k or a tetrahedral mesh file", "")
+    template: str = _p(
+        "auto",
+        "template: auto (the ball or prolate spheroid closest to the target's shape), "
+        "auto-3.8k, auto-200k, a shipped name (27.6k = the ball, prolate2-27.6k, ...) "
+        "or a tetrahedral mesh file",
+        "",
+    )
     placement: PlacementParams = field(default_factory=PlacementParams)
     distance: DistanceParams = field(default_factory=DistanceParams)
     edge: EdgeMapParams = field(default_factory=EdgeMapParams)

@@ -37,6 +37,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import templates
+from .boundary_map import map_boundary, template_sphere
 from .distance import SurfaceDistance
 from .edgemap import edge_map
 from .eikonal import solve_eikonal
@@ -50,6 +51,7 @@ from .locate import prolongation_matrix
 from .optimize import relax_on_surface, smooth_quality, untangle
 from .params import FitParams
 from .placement import apply_map, mesh_moments, placing_map
+from .sphere_map import untangle_on_sphere
 from .surface_fit import fit_boundary
 from .target import Target
 from .tetmesh import TetMesh, dihedral_angles, mean_ratio
@@ -124,8 +126,9 @@ def _default_events(target: Target, params: FitParams, given: TetMesh | None):
 
     # -- placement ------------------------------------------------------------------------
     if given is None:
-        fine_ref = templates.load_template(params.template)
-        coarse_name = templates.coarse_companion(params.template) if params.flow.coarse else None
+        name = templates.resolve_template(params.template, target.moments)
+        fine_ref = templates.load_template(name)
+        coarse_name = templates.coarse_companion(name) if params.flow.coarse else None
         coarse_ref = templates.load_template(coarse_name) if coarse_name else None
         A, b = placing_map(
             mesh_moments(fine_ref), target.moments, params.placement.method, params.placement.scale
@@ -149,7 +152,8 @@ def _default_events(target: Target, params: FitParams, given: TetMesh | None):
     clock.lap("placement")
     yield Event(
         "placement",
-        f"template {params.template}: {fine.n_points} vertices, {fine.n_tets} cells"
+        f"template {name if given is None else 'given'}: {fine.n_points} vertices, "
+        f"{fine.n_tets} cells"
         + (f"; flowing its {coarse.n_points}-vertex companion" if coarse is not None else ""),
         progress=0.05,
         arrays=arrays,
@@ -222,13 +226,26 @@ def _default_events(target: Target, params: FitParams, given: TetMesh | None):
 
     # -- carry the motion to the fine mesh, snap, relax -------------------------------------
     if coarse is not None:
-        P = prolongation_matrix(coarse, fine.points)
+        # Nested templates carry their refinement; others are related by point location.
+        P = (
+            templates.prolongation(name, coarse_name)
+            if name in templates.NESTED
+            else prolongation_matrix(coarse, fine.points)
+        )
         flowed = fine.points + P @ (outcome.points - coarse.points)
     else:
         flowed = outcome.points
     bnd = BoundaryTopology.of(fine)
     xb = flowed[bnd.vertices]
-    if params.snap.enabled:
+    facet_tags = None
+    if params.snap.enabled and params.snap.method == "sphere":
+        u, _ = untangle_on_sphere(template_sphere(fine.points[bnd.vertices]), bnd.local)
+        bmap = map_boundary(
+            target, bnd, u, xb, equalise=params.snap.equalise, relax=params.snap.relax
+        )
+        xb, facet_tags = bmap.points, bmap.facet_tags
+        log.info("boundary map: %s", bmap.info)
+    elif params.snap.enabled:
         if params.snap.cover:
             xb, cover_info = fit_boundary(
                 xb,
@@ -274,12 +291,17 @@ def _default_events(target: Target, params: FitParams, given: TetMesh | None):
     )
 
     extra = {"snap": {"volume_offset": offset, "volume_offset_rel": offset / L, **ext_info}}
-    return (yield from finish_events(mesh, target, dist, params, clock, outcome, history, extra))
+    return (
+        yield from finish_events(
+            mesh, target, dist, params, clock, outcome, history, extra, facet_tags
+        )
+    )
 
 
-def finish_events(mesh, target, dist, params, clock, outcome, history, extra=None):
+def finish_events(mesh, target, dist, params, clock, outcome, history, extra=None, facet_tags=None):
     """The common end of every fit: untangle if needed, optimise quality with the boundary
-    fixed, tag the facets, measure; yields the ``smooth`` and ``done`` events and returns the
+    fixed, tag the facets (by the boundary map's regions if given, else by the nearest target
+    face), measure; yields the ``smooth`` and ``done`` events and returns the
     :class:`FitResult`."""
     bnd = BoundaryTopology.of(mesh)
 
@@ -303,7 +325,7 @@ def finish_events(mesh, target, dist, params, clock, outcome, history, extra=Non
         meta={"mesh": "fine"},
     )
 
-    result = _finish(mesh, q, target, dist, params, clock, outcome, history)
+    result = _finish(mesh, q, target, dist, params, clock, outcome, history, facet_tags)
     result.report |= extra or {}
     yield Event(
         "done",
@@ -363,13 +385,14 @@ def tag_facets(mesh: TetMesh, facets: np.ndarray, target: Target, dist: SurfaceD
     return target.surface.face_tags[face].astype(np.int32)
 
 
-def _finish(mesh, q, target, dist, params, clock, outcome, history) -> FitResult:
+def _finish(mesh, q, target, dist, params, clock, outcome, history, tags=None) -> FitResult:
     facets = mesh.boundary_facets()
     bverts = np.unique(facets)
     d_b = dist.query(mesh.points[bverts]).distance
     fit_error = np.full(mesh.n_points, np.nan)
     fit_error[bverts] = d_b
-    tags = tag_facets(mesh, facets, target, dist)
+    if tags is None:
+        tags = tag_facets(mesh, facets, target, dist)
     report = fit_report(mesh, q, facets, d_b, target, dist, params, clock, outcome)
     return FitResult(mesh, facets, tags, dict(target.markers), fit_error, q, report, history)
 

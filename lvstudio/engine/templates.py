@@ -1,60 +1,188 @@
-"""Template tetrahedral meshes: the shipped unit balls, refined balls, and user meshes.
+"""Template tetrahedral meshes: unit balls, prolate spheroids, refined templates, user meshes.
 
-Built-in names (radius 1, centred at the origin):
+Built-in shapes (:data:`SHAPES`), all of the unit ball's volume 4/3 pi, centred at the origin:
 
-- ``ball-3.8k``: 3,856 vertices (the thesis's ball had 3,827), shipped;
-- ``ball-27.6k``: 27,579 vertices (the thesis's 27,593), shipped;
-- ``ball-200k``: ~207k vertices, ``ball-27.6k`` refined by :func:`~.refine.refine_ball` on
-  first use, then cached in memory and under ``$XDG_CACHE_HOME/lvstudio`` (~20 s once).
+- ``ball``: the unit ball;
+- ``prolate1.5``, ``prolate2``, ``prolate2.5``, ``prolate3``: prolate spheroids of aspect ratio
+  ``k`` = 1.5, 2, 2.5, 3, semi-axes ``(k, 1, 1) / k^(1/3)``, long axis along x.
 
-Aliases: ``3.8k``, ``27.6k``, ``200k`` and ``refined``. Any other argument is a path to a
-tetrahedral mesh in a format meshio reads (``.vtu``, ``.msh``, ``.xdmf``, ``.mesh``, ``.xml``,
-...) or a template ``.npz``. Shipped templates are ``.npz`` files with ``points (n, 3)
-float64`` and ``tets (m, 4) int32`` (``scripts/make_templates.py`` makes them); they load in a
-few milliseconds.
+A template placed on the target's inertia ellipsoid is stretched by the ratio of the two
+ellipsoids' axes, and vertex moves cannot undo a uniform stretch: placed on the CT sample's LV
+(inertia semi-axes 2.5 : 1.2 : 1), the 27.6k ball's mean quality drops from 0.91 to 0.67, the
+2.5 spheroid's only to 0.90. :func:`choose_template` picks the shape for a target.
+
+Each shape comes in three sizes, named ``<shape>-<size>``:
+
+- ``-3.8k``: ~3.8k vertices (the ball: 3,856; the thesis's ball had 3,827), shipped;
+- ``-27.6k``: ~27.6k vertices (the ball: 27,359; the thesis's 27,593), shipped;
+- ``-200k``: ~200k vertices, made from ``-27.6k`` on first use, then cached in memory and under
+  ``$XDG_CACHE_HOME/lvstudio`` (tens of seconds, once).
+
+The sizes are nested (:data:`NESTED`): each is the red refinement (:func:`refine_spheroid`) of
+the next smaller one, with the new boundary vertices put on the analytic surface and then every
+vertex moved a little by the quality optimiser. The first ``n_coarse`` vertices of a refined
+template are the coarse vertices in order, vertex ``n_coarse + i`` is (up to those moves) the
+midpoint of coarse edge ``edge_parents[i]``, and cell ``8 k + j`` lies in coarse cell ``k``:
+:func:`load_refinement`, :func:`prolongation`.
+
+Aliases: ``3.8k``, ``27.6k``, ``200k`` and ``refined`` name the ball; a shape alone
+(``prolate2.5``) its 27.6k template.
+
+``auto``, ``auto-3.8k``, ``auto-27.6k`` and ``auto-200k`` (:data:`AUTO`) mean "the shape that
+suits the target, in that size" (``auto`` = ``auto-27.6k``). :func:`load_template` cannot
+resolve them, as it does not see the target: the pipeline first calls
+:func:`resolve_template` (that is, :func:`choose_template` on the target's moments).
+
+Any other argument is a path to a tetrahedral mesh in a format meshio reads (``.vtu``,
+``.msh``, ``.xdmf``, ``.mesh``, ``.xml``, ...) or a template ``.npz``. Shipped templates are
+``.npz`` files with ``points (n, 3) float64``, ``tets (m, 4) int32`` and, for a refined one,
+``edge_parents (n - n_coarse, 2) int32`` (``scripts/make_templates.py`` makes them); they load
+in ~2 ms (3.8k) or ~30 ms (27.6k).
 """
 
 from __future__ import annotations
 
 import functools
 import hashlib
+import itertools
 import logging
 import os
 from pathlib import Path
 
 import meshio
 import numpy as np
+import scipy.sparse as sp
 
+from ._arrays import frozen
 from .assets import asset_path
 from .atomic import atomic_path
-from .errors import InputError
-from .refine import refine_ball
-from .tetmesh import TetMesh, all_faces, unique_rows
+from .errors import InputError, ParameterError
+from .optimize import Projector, smooth_quality, untangle
+from .placement import SolidMoments
+from .refine import Refinement, refine_uniform
+from .tetmesh import TetMesh, all_faces, unique_edges, unique_rows
 from .tolerances import TOL
 
 log = logging.getLogger(__name__)
 
+#: Built-in shape -> aspect ratio ``k`` (long semi-axis over the two equal short ones).
+SHAPES = {"ball": 1.0, "prolate1.5": 1.5, "prolate2": 2.0, "prolate2.5": 2.5, "prolate3": 3.0}
+#: Template sizes, smallest first; each is the uniform refinement of the previous one.
+SIZES = ("3.8k", "27.6k", "200k")
 #: Shipped template name -> file name in ``assets/templates``.
-TEMPLATE_FILES = {"ball-3.8k": "ball-3.8k.npz", "ball-27.6k": "ball-27.6k.npz"}
+TEMPLATE_FILES = {f"{s}-{z}": f"{s}-{z}.npz" for s in SHAPES for z in SIZES[:2]}
 #: Templates made on demand: name -> (source template, recipe version in the cache key).
-REFINED = {"ball-200k": ("ball-27.6k", "refine_ball-1")}
-ALIASES = {"3.8k": "ball-3.8k", "27.6k": "ball-27.6k", "200k": "ball-200k"}
-ALIASES["refined"] = "ball-200k"
+REFINED = {f"{s}-200k": (f"{s}-27.6k", "refine_spheroid-1") for s in SHAPES}
+#: Refined template -> the template it is the uniform refinement of.
+NESTED = {f"{s}-{b}": f"{s}-{a}" for s in SHAPES for a, b in itertools.pairwise(SIZES)}
 #: The template a fit may flow first and carry over (:func:`.locate.prolongation_matrix`):
 #: the flow only brings the boundary near the target, which snapping then finishes.
-COARSE = {"ball-27.6k": "ball-3.8k", "ball-200k": "ball-3.8k"}
+COARSE = {f"{s}-{z}": f"{s}-{SIZES[0]}" for s in SHAPES for z in SIZES[1:]}
+ALIASES = {z: f"ball-{z}" for z in SIZES} | {"refined": "ball-200k"}
+ALIASES |= {s: f"{s}-27.6k" for s in SHAPES}
+#: Template names chosen from the target (:func:`resolve_template`) -> the size they stand for.
+AUTO = {"auto": "27.6k"} | {f"auto-{z}": z for z in SIZES}
+#: Targets whose inertia aspect ratio (:func:`aspect_ratio`) is below this get the ball. On
+#: spheroidal targets the placed ball and 1.5 spheroid tie in mean quality at ~1.23, the log
+#: midpoint sqrt(1.5) (``scripts/make_templates.py --stretch``: 0.8950 vs 0.8986 at 1.25); on
+#: triaxial ones the ball keeps up longer, as it needs no long axis (the thesis's 0.8 : 0.7 : 0.6
+#: ellipsoid, aspect 1.234: 0.8919 vs 0.8906), so the ball's band ends a little above.
+BALL_MAX_ASPECT = 1.25
 
 
 def template_names() -> list[str]:
-    """The built-in template names, smallest first."""
-    return [*TEMPLATE_FILES, *REFINED]
+    """The built-in template names: shape by shape (the ball first), smallest first."""
+    return [f"{s}-{z}" for s in SHAPES for z in SIZES]
+
+
+def semi_axes(shape: str) -> np.ndarray:
+    """(3,) float64 semi-axes of a built-in shape, ``(k, 1, 1) / k^(1/3)``, longest first."""
+    k = SHAPES[shape]
+    return np.array([k, 1.0, 1.0]) / np.cbrt(k)
+
+
+def spheroid_projector(axes) -> Projector:
+    """The map of points ``(q, 3)`` onto the centred ellipsoid of semi-axes ``axes (3,)`` along
+    the ray from its centre: exact to rounding, and the identity on the surface."""
+    a = np.asarray(axes, dtype=np.float64)
+
+    def project(p: np.ndarray) -> np.ndarray:
+        u = p / a
+        return p / np.sqrt(np.einsum("ij,ij->i", u, u))[:, None]
+
+    return project
+
+
+def refine_spheroid(mesh: TetMesh, axes, iterations: int = 5) -> Refinement:
+    """Refine a meshed centred ellipsoid uniformly, keeping its boundary on the ellipsoid.
+
+    Like :func:`.refine.refine_ball` for an ellipsoid of semi-axes ``axes (3,)`` along x, y, z:
+    the boundary vertices are put on it radially, any cell this inverts is untangled, and
+    ``iterations`` sweeps of the quality optimiser follow, boundary vertices sliding on it.
+
+    Returns
+    -------
+    The :class:`.refine.Refinement` (``8 m`` cells) at the optimised positions; its vertex and
+    cell numbering is :func:`.refine.refine_uniform`'s.
+    """
+    project = spheroid_projector(axes)
+    ref = refine_uniform(mesh)
+    points = ref.mesh.points.copy()
+    bnd = ref.mesh.boundary_vertices()
+    points[bnd] = project(points[bnd])
+    fine = ref.mesh.with_points(points)
+    free = np.ones(fine.n_points, dtype=bool)
+    if np.any(fine.quality() <= 0):
+        fine = untangle(fine, free, project=project)
+    fine = smooth_quality(fine, free, iterations=iterations, project=project)
+    return Refinement(fine, ref.edge_parents, ref.parent_cell)
+
+
+def aspect_ratio(moments: SolidMoments) -> float:
+    """``a1 / sqrt(a2 a3)`` of the inertia semi-axes ``a1 >= a2 >= a3``: 1 for a ball, ``k``
+    for the spheroid of aspect ``k``."""
+    a = moments.axes[0]
+    return float(a[0] / np.sqrt(a[1] * a[2]))
+
+
+def choose_template(moments: SolidMoments, size: str = "27.6k") -> str:
+    """The built-in template of ``size`` whose shape suits a target of these ``moments``.
+
+    The prolate spheroid whose aspect ratio is closest in log to the target's
+    (:func:`aspect_ratio`), or the ball below :data:`BALL_MAX_ASPECT`.
+
+    Raises
+    ------
+    ParameterError
+        If ``size`` is not one of :data:`SIZES`.
+    """
+    if size not in SIZES:
+        raise ParameterError(f"template size {size!r} is not one of {', '.join(SIZES)}")
+    r = aspect_ratio(moments)
+    if r < BALL_MAX_ASPECT:
+        shape = "ball"
+    else:
+        shape = min((s for s in SHAPES if s != "ball"), key=lambda s: abs(np.log(r / SHAPES[s])))
+    log.info("target aspect ratio %.3f: template %s-%s", r, shape, size)
+    return f"{shape}-{size}"
+
+
+def resolve_template(name_or_path: str | os.PathLike, moments: SolidMoments) -> str | os.PathLike:
+    """``name_or_path`` with an :data:`AUTO` name replaced by :func:`choose_template`'s choice
+    for a target of these ``moments``; anything else is returned unchanged."""
+    size = AUTO.get(str(name_or_path))
+    return name_or_path if size is None else choose_template(moments, size)
 
 
 def coarse_companion(name_or_path: str | os.PathLike) -> str | None:
     """The coarser built-in template to flow in place of ``name_or_path``, or ``None`` (the
-    coarsest template and user meshes have none)."""
+    coarsest templates and user meshes have none)."""
+    return COARSE.get(_canonical(name_or_path))
+
+
+def _canonical(name_or_path: str | os.PathLike) -> str:
     key = str(name_or_path)
-    return COARSE.get(ALIASES.get(key, key))
+    return ALIASES.get(key, key)
 
 
 def load_template(name_or_path: str | os.PathLike) -> TetMesh:
@@ -63,18 +191,76 @@ def load_template(name_or_path: str | os.PathLike) -> TetMesh:
     Raises
     ------
     InputError
-        If the file does not exist, cannot be read, holds no tetrahedra, or has degenerate or
-        overlapping cells; the message names the file.
+        If ``name_or_path`` is an :data:`AUTO` name (resolve it first), or the file does not
+        exist, cannot be read, holds no tetrahedra, or has degenerate or overlapping cells; the
+        message names the file.
     """
-    key = str(name_or_path)
-    name = ALIASES.get(key, key)
+    if str(name_or_path) in AUTO:
+        raise InputError(
+            f"template {str(name_or_path)!r} is chosen from the target: resolve it with "
+            "resolve_template(name, target.moments) before loading"
+        )
+    name = _canonical(name_or_path)
     if name in TEMPLATE_FILES or name in REFINED:
         return _builtin(name)
     return read_tet_mesh(name_or_path)
 
 
+def load_refinement(name: str) -> tuple[str, Refinement]:
+    """``(coarse_name, refinement)``: the built-in template ``name`` (or alias) as the uniform
+    refinement of ``coarse_name`` (:data:`NESTED`). ``refinement.mesh`` is
+    ``load_template(name)``; its ``edge_parents (n_fine - n_coarse, 2) int64`` and
+    ``parent_cell (8 m_coarse,) int64`` are read-only.
+
+    Raises
+    ------
+    InputError
+        If ``name`` is not a refined built-in template.
+    """
+    key = _canonical(name)
+    if key not in NESTED:
+        raise InputError(
+            f"template {str(name)!r} is not the refinement of a built-in template "
+            f"(refined templates: {', '.join(NESTED)})"
+        )
+    return NESTED[key], _refinement(key)
+
+
+def prolongation(fine: str, coarse: str | None = None) -> sp.csr_matrix:
+    """``P (n_fine, n_coarse)``: coarse vertex values to the vertices of the nested built-in
+    template ``fine``, through the chain of refinements down to ``coarse`` (default: the coarse
+    companion). One level takes a coarse vertex's value or the mean of a coarse edge's two;
+    rows sum to 1. That is exact P1 interpolation at the nominal (unoptimised) positions: for
+    the shipped templates it differs from :func:`.locate.prolongation_matrix` at the moved
+    positions by a fraction of the vertex moves times the field's gradient.
+
+    Raises
+    ------
+    InputError
+        If ``coarse`` is not ``fine`` or one of its ancestors in :data:`NESTED` (or, without
+        ``coarse``, if ``fine`` has no coarse companion).
+    """
+    name = _canonical(fine)
+    target = _canonical(coarse) if coarse is not None else coarse_companion(name)
+    if target is None:
+        raise InputError(f"template {str(fine)!r} has no coarse companion")
+    P = sp.identity(load_template(name).n_points, format="csr")
+    while name != target:
+        if name not in NESTED:
+            raise InputError(f"template {str(fine)!r} is not refined from {target!r}")
+        parent, ref = load_refinement(name)
+        nc, ne = ref.n_coarse, len(ref.edge_parents)
+        rows = np.concatenate([np.arange(nc), np.repeat(nc + np.arange(ne), 2)])
+        cols = np.concatenate([np.arange(nc), ref.edge_parents.ravel()])
+        vals = np.concatenate([np.ones(nc), np.full(2 * ne, 0.5)])
+        P = P @ sp.csr_matrix((vals, (rows, cols)), shape=(nc + ne, nc))
+        name = parent
+    return P.tocsr()
+
+
 def clear_cache() -> None:
     """Forget the templates loaded so far (the disk cache stays)."""
+    _refinement.cache_clear()
     _builtin.cache_clear()
 
 
@@ -92,13 +278,28 @@ def _builtin(name: str) -> TetMesh:
         except InputError as err:
             log.warning("ignoring a damaged cache file: %s", err)
     log.info("making %s from %s (cached afterwards in %s)", name, source, cached.parent)
-    mesh = refine_ball(_builtin(source))
+    mesh = refine_spheroid(_builtin(source), semi_axes(source.rsplit("-", 1)[0])).mesh
     try:
         cached.parent.mkdir(parents=True, exist_ok=True)
         save_template(mesh, cached)
     except (OSError, InputError) as err:
         log.warning("could not cache %s: %s", name, err)
     return mesh
+
+
+@functools.cache
+def _refinement(name: str) -> Refinement:
+    fine, coarse = _builtin(name), _builtin(NESTED[name])
+    if name in TEMPLATE_FILES:
+        path = asset_path("templates", TEMPLATE_FILES[name])
+        edges = np.asarray(_read_npz(path, "edge_parents"), dtype=np.int64)
+        if len(edges) != fine.n_points - coarse.n_points or fine.n_tets != 8 * coarse.n_tets:
+            raise InputError(f"{path}: not the uniform refinement of template {NESTED[name]}")
+    else:
+        # Made by refine_uniform, whose new vertices follow the sorted unique coarse edges.
+        edges = unique_edges(coarse.tets)
+    parent_cell = np.repeat(np.arange(coarse.n_tets), 8)
+    return Refinement(fine, frozen(edges), frozen(parent_cell))
 
 
 def cache_dir() -> Path:
@@ -108,18 +309,24 @@ def cache_dir() -> Path:
     return Path(base) / "lvstudio"
 
 
-def save_template(mesh: TetMesh, path: str | os.PathLike) -> None:
-    """Write ``mesh`` as a compressed template ``.npz`` (``points`` float64, ``tets`` int32),
-    atomically."""
-    tets = mesh.tets.astype(np.int32 if mesh.n_points < 2**31 else np.int64)
+def save_template(
+    mesh: TetMesh, path: str | os.PathLike, edge_parents: np.ndarray | None = None
+) -> None:
+    """Write ``mesh`` as a compressed template ``.npz`` (``points`` float64, ``tets`` int32,
+    and ``edge_parents (e, 2)`` int32 if given), atomically."""
+    itype = np.int32 if mesh.n_points < 2**31 else np.int64
+    arrays = {"points": mesh.points, "tets": mesh.tets.astype(itype)}
+    if edge_parents is not None:
+        arrays["edge_parents"] = np.asarray(edge_parents).astype(itype)
     with atomic_path(path) as tmp, open(tmp, "wb") as f:
-        np.savez_compressed(f, points=mesh.points, tets=tets)
+        np.savez_compressed(f, **arrays)
 
 
-def _read_npz(path: Path) -> TetMesh:
+def _read_npz(path: Path, key: str | None = None):
+    """The template mesh in ``path``, or only its array ``key``."""
     try:
         with np.load(path) as data:
-            return TetMesh(data["points"], data["tets"])
+            return TetMesh(data["points"], data["tets"]) if key is None else data[key]
     except (OSError, KeyError, ValueError) as err:
         raise InputError(f"{path}: not a template mesh ({err})") from err
 

@@ -1,0 +1,354 @@
+"""The feature-aware map of the template's boundary onto the target.
+
+1. **A sphere for the target** (:mod:`lvstudio.engine.sphere_map`): target vertices take the
+   sphere positions of their closest points on a proxy (the template's boundary after
+   placement and flow); flipped triangles are repaired and the embedding is made
+   area-preserving, so that the template's evenly spread sphere points land evenly on the
+   target.
+2. **Rims as template edges**: each cap's rim (the loop where cap and wall meet) is a curve on
+   that sphere. A closed path of template boundary edges is laid along it (shortest paths
+   between the template vertices nearest to the curve), and its vertices are moved onto the
+   curve, evenly by arc length. The paths cut the template's boundary into regions: the wall
+   and one region per cap.
+3. **Map and relax by region**: every template vertex goes to its sphere point's image on the
+   target; a vertex whose image fell on the wrong side of a rim is pulled onto its own region;
+   then each region is relaxed tangentially on its own part of the target (fold-protected),
+   rim vertices fixed on the rim. Facets are tagged by region, so every cap facet lies on its
+   cap.
+
+The map is fold-free by construction (a composition of bijections), so it covers the whole
+target, and the interior only has to follow a boundary motion that is, after the placement on
+the inertia ellipsoid, mostly normal to it.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components, dijkstra
+from scipy.spatial import cKDTree
+
+from .distance import SurfaceDistance
+from .flow import BoundaryTopology
+from .optimize import relax_on_surface
+from .sphere_map import (
+    SphereLocator,
+    equalise_areas,
+    induced_embedding,
+    map_to_target,
+    unit,
+    untangle_on_sphere,
+)
+from .surface import WALL, Surface
+from .target import Target
+
+log = logging.getLogger(__name__)
+
+#: Weight of the distance to the rim curve in the rim paths' edge costs (per edge length^2).
+_RIM_PENALTY = 20.0
+
+
+@dataclass(frozen=True)
+class BoundaryMap:
+    """Where the template's boundary vertices go.
+
+    Attributes
+    ----------
+    points : (nb, 3) float64, the mapped boundary vertices, on the target.
+    region : (nb,) int32, the target tag each vertex lies on (a rim vertex: its cap's tag).
+    rim : (nb,) bool, vertices laid on a rim.
+    facet_tags : (b,) int32, the region of every boundary facet (wall 0, cap k).
+    info : figures for the report.
+    """
+
+    points: np.ndarray
+    region: np.ndarray
+    rim: np.ndarray
+    facet_tags: np.ndarray
+    info: dict
+
+
+def template_sphere(points: np.ndarray) -> np.ndarray:
+    """(q, 3) the template's own sphere positions of its (reference) boundary ``points``:
+    radial projection after whitening by its inertia ellipsoid (exact for balls/spheroids)."""
+    c = points.mean(axis=0)
+    d = points - c
+    w, v = np.linalg.eigh(d.T @ d / len(d))
+    if np.linalg.det(v) < 0:  # a rotation, not a reflection: orientation must survive
+        v[:, 0] = -v[:, 0]
+    return unit((d @ v) / np.sqrt(w) @ v.T)
+
+
+class _Regions:
+    """The target split by tag, with one exact projector per part."""
+
+    def __init__(self, target: Target):
+        self.target = target
+        surf = target.surface
+        self.tags = np.unique(surf.face_tags)
+        self._dist = {
+            int(k): SurfaceDistance(Surface(surf.points, surf.faces[surf.face_tags == k]))
+            for k in self.tags
+        }
+
+    def project(self, tag: int):
+        d = self._dist[int(tag)]
+        return lambda p: d.query(p).closest
+
+
+def map_boundary(
+    target: Target,
+    bnd: BoundaryTopology,
+    u: np.ndarray,
+    proxy: np.ndarray,
+    *,
+    equalise: int = 300,
+    relax: int = 20,
+) -> BoundaryMap:
+    """Map the template's boundary (sphere positions ``u (nb, 3)``, topology ``bnd``) onto
+    ``target`` through the target's sphere induced by ``proxy (nb, 3)``, the boundary's current
+    positions near the target (see the module docstring)."""
+    surf = target.surface
+    s = induced_embedding(surf.points, proxy, u, bnd.local)
+    s, flips = untangle_on_sphere(s, surf.faces)
+    if equalise:  # never flips a triangle, so the embedding stays as valid as it is now
+        s = equalise_areas(s, surf.faces, curvature_weighted_areas(surf), iterations=equalise)
+    info = {"sphere_flips_left": flips}
+    locator = SphereLocator(s, surf.faces)
+    u = u.copy()
+    rim = np.zeros(len(u), bool)
+    rim_tag = np.zeros(len(u), np.int32)
+    rim_edges = []
+    for cap in target.caps:
+        path = _rim_path(bnd, u, s[cap.loop])
+        if len(path) < 3:
+            log.warning("cap %s: its rim is too small for the template to follow", cap.name)
+            continue
+        u[path] = _onto_curve(u[path], s[cap.loop])
+        rim[path] = True
+        rim_tag[path] = cap.tag
+        rim_edges.append(np.sort(np.stack([path, np.roll(path, -1)], axis=1), axis=1))
+    cuts = np.concatenate(rim_edges) if rim_edges else np.zeros((0, 2), np.int64)
+    facet_region = _facet_regions(bnd, u, cuts, locator, surf.face_tags)
+    region = np.full(len(u), WALL, np.int32)
+    for k in np.unique(facet_region):  # caps after the wall, so a cap's region wins at rims
+        region[bnd.local[facet_region == k].ravel()] = k
+    region[rim] = rim_tag[rim]
+    x, face, _ = map_to_target(u, locator, surf.points)
+    parts = _Regions(target)
+    wrong = (surf.face_tags[face] != region) & ~rim
+    for k in np.unique(region[wrong]):
+        sel = wrong & (region == k)
+        x[sel] = parts.project(k)(x[sel])
+    info["pulled_into_region"] = int(wrong.sum())
+    if relax:
+        for k in np.unique(region):
+            mine = (region == k) & ~rim
+            x = relax_on_surface(x, bnd.local, parts.project(k), iterations=relax, fixed=~mine)
+    x, info["coverage"] = _cover(x, bnd.local, region, rim, target, parts)
+    info["rim_vertices"] = int(rim.sum())
+    info["regions"] = {int(k): int((facet_region == k).sum()) for k in np.unique(facet_region)}
+    return BoundaryMap(x, region, rim, facet_region.astype(np.int32), info)
+
+
+def curvature_weighted_areas(surface: Surface, bend: float = np.radians(20.0)) -> np.ndarray:
+    """(k,) face areas times ``1 + (theta / bend)^2``, ``theta`` the largest angle between a
+    face's normal and its neighbours': curved parts of the target (grooves, ridges) get more of
+    the template's vertices than their area alone would give them."""
+    from .topology import edge_table
+
+    pairs = edge_table(surface.faces).partner_pairs() // 3
+    n = surface.face_normals
+    theta = np.arccos(np.clip(np.einsum("ij,ij->i", n[pairs[:, 0]], n[pairs[:, 1]]), -1, 1))
+    worst = np.zeros(surface.n_faces)
+    np.maximum.at(worst, pairs[:, 0], theta)
+    np.maximum.at(worst, pairs[:, 1], theta)
+    return surface.face_areas * (1.0 + (worst / bend) ** 2)
+
+
+def _cover(x, faces, region, rim, target: Target, parts: _Regions, rounds: int = 10):
+    """Pull mesh vertices towards the parts of the target the mesh does not cover yet.
+
+    Each target vertex farther than a tenth of a mean edge from the mesh attracts its nearest
+    movable mesh vertex (rim vertices stay on their rims); attracted vertices move halfway,
+    along the target (re-projected onto their own region), unless the move would turn a
+    facet against its neighbours'. Returns the positions and the largest gap per round.
+    """
+    surf = target.surface
+    h = float(np.linalg.norm(x[faces] - np.roll(x[faces], 1, axis=1), axis=2).mean())
+    movable = np.flatnonzero(~rim)
+    # A target finer than the template says nothing more about coverage: two target points
+    # per mesh vertex suffice (every k-th, deterministic).
+    probe = surf.points[:: max(1, surf.n_points // (2 * len(x)))]
+    gaps = []
+    for _ in range(rounds):
+        back = SurfaceDistance(Surface(x, faces)).query(probe)
+        gaps.append(float(back.distance.max()))
+        far = np.flatnonzero(back.distance > 0.1 * h)
+        if not len(far):
+            break
+        _, near = cKDTree(x[movable]).query(probe[far])
+        v = movable[near]
+        pull = np.zeros_like(x)
+        count = np.bincount(v, minlength=len(x)).astype(float)
+        for d in range(3):
+            pull[:, d] = np.bincount(v, probe[far, d] - x[v, d], minlength=len(x))
+        moved = np.flatnonzero(count > 0)
+        trial = x.copy()
+        trial[moved] += 0.5 * pull[moved] / count[moved, None]
+        for k in np.unique(region[moved]):
+            sel = moved[region[moved] == k]
+            trial[sel] = parts.project(k)(trial[sel])
+        bad = _folded(trial, faces, x) | (_facet_quality(trial, faces) < 0.25)
+        undo = np.zeros(len(x), bool)
+        undo[faces[bad].ravel()] = True
+        trial[undo] = x[undo]
+        x = trial
+    return x, gaps
+
+
+def _facet_quality(x, faces) -> np.ndarray:
+    """(b,) mean ratio of the facets (1 equilateral)."""
+    t = x[faces]
+    e = np.linalg.norm(t - np.roll(t, 1, axis=1), axis=2)
+    area = 0.5 * np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1)
+    return 4.0 * np.sqrt(3.0) * area / (e**2).sum(axis=1)
+
+
+def _folded(x, faces, before) -> np.ndarray:
+    """(b,) facets whose normal turned by more than 60 degrees from ``before``."""
+
+    def normals(p):
+        t = p[faces]
+        return unit(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]))
+
+    return np.einsum("ij,ij->i", normals(x), normals(before)) < 0.8
+
+
+def _edges(bnd: BoundaryTopology) -> np.ndarray:
+    f = bnd.local
+    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    return np.unique(np.sort(e, axis=1), axis=0)
+
+
+def _rim_path(bnd: BoundaryTopology, u: np.ndarray, curve: np.ndarray) -> np.ndarray:
+    """A simple closed path of template vertices along the spherical polyline ``curve``."""
+    e = _edges(bnd)
+    length = np.linalg.norm(u[e[:, 0]] - u[e[:, 1]], axis=1)
+    h = float(length.mean())
+    dense = _resample(curve, h / 4)
+    off, _ = cKDTree(dense).query(0.5 * (u[e[:, 0]] + u[e[:, 1]]))
+    w = length * (1.0 + _RIM_PENALTY * (off / h) ** 2)
+    n = len(u)
+    G = sp.coo_matrix(
+        (np.r_[w, w], (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(n, n)
+    ).tocsr()
+    _, seeds = cKDTree(u).query(_resample(curve, h))
+    seeds = seeds[np.r_[True, seeds[1:] != seeds[:-1]]]
+    if len(seeds) > 1 and seeds[0] == seeds[-1]:
+        seeds = seeds[:-1]
+    if len(seeds) < 3:
+        return seeds
+    _, pred = dijkstra(G, indices=seeds, return_predecessors=True, limit=40 * h)
+    walk: list[int] = []
+    for i, a in enumerate(seeds):
+        b = seeds[(i + 1) % len(seeds)]
+        leg = [b]
+        while leg[-1] != a and leg[-1] >= 0:
+            leg.append(pred[i, leg[-1]])
+        walk += leg[::-1][:-1]
+    return _no_ear(_simple_cycle(np.array(walk)), bnd.local)
+
+
+def _simple_cycle(walk: np.ndarray) -> np.ndarray:
+    """Drop the excursions of a closed walk so that no vertex repeats."""
+    out: list[int] = []
+    where: dict[int, int] = {}
+    for v in walk:
+        v = int(v)
+        if v in where:
+            cut = where[v]
+            for w in out[cut + 1 :]:
+                del where[w]
+            out = out[: cut + 1]
+        else:
+            where[v] = len(out)
+            out.append(v)
+    return np.array(out, dtype=np.int64)
+
+
+def _no_ear(path: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """The cycle with its *ears* cut: where three consecutive path vertices span one template
+    triangle, the middle one is dropped (the path takes the triangle's third edge). Laid on
+    the rim, an ear would flatten that triangle into a segment of the rim."""
+    tri = {tuple(sorted(f)) for f in faces.tolist()}
+    path = list(path)
+    changed = True
+    while changed and len(path) > 3:
+        changed = False
+        for i in range(len(path)):
+            a, b, c = path[i - 1], path[i], path[(i + 1) % len(path)]
+            if tuple(sorted((a, b, c))) in tri:
+                del path[i]
+                changed = True
+                break
+    return np.array(path, dtype=np.int64)
+
+
+def _resample(curve: np.ndarray, spacing: float) -> np.ndarray:
+    """Points every ``spacing`` along the closed polyline ``curve (m, 3)``."""
+    closed = np.vstack([curve, curve[:1]])
+    seg = np.linalg.norm(np.diff(closed, axis=0), axis=1)
+    t = np.r_[0.0, np.cumsum(seg)]
+    n = max(int(np.ceil(t[-1] / spacing)), 3)
+    q = np.linspace(0.0, t[-1], n, endpoint=False)
+    return np.stack([np.interp(q, t, closed[:, d]) for d in range(3)], axis=1)
+
+
+def _onto_curve(path_u: np.ndarray, curve: np.ndarray) -> np.ndarray:
+    """The path's vertices moved onto the closed curve, evenly by arc length, keeping their
+    order and the curve's direction."""
+    closed = np.vstack([curve, curve[:1]])
+    seg = np.linalg.norm(np.diff(closed, axis=0), axis=1)
+    t = np.r_[0.0, np.cumsum(seg)]
+    total = t[-1]
+    dense = _resample(curve, total / (20 * len(curve)))
+    _, idx = cKDTree(dense).query(path_u)
+    tau = idx / len(dense)  # each path vertex's nearest curve parameter in [0, 1)
+    # The path's direction along the curve: the sign of its mean parameter step.
+    steps = (np.diff(np.r_[tau, tau[:1]]) + 0.5) % 1.0 - 0.5
+    direction = 1.0 if steps.sum() >= 0 else -1.0
+    k = np.arange(len(path_u)) / len(path_u)
+    start = (tau - direction * k) % 1.0
+    # Circular mean of the start so one outlier cannot shift the whole path.
+    phase = np.angle(np.exp(2j * np.pi * start).mean()) / (2 * np.pi) % 1.0
+    q = ((phase + direction * k) % 1.0) * total
+    return unit(np.stack([np.interp(q, t, closed[:, d]) for d in range(3)], axis=1))
+
+
+def _facet_regions(bnd, u, cuts, locator: SphereLocator, face_tags) -> np.ndarray:
+    """(b,) tag of every template boundary facet: components of the facets not joined across a
+    rim edge, each tagged by the target tag most of its facets' centres fall on."""
+    f = bnd.local
+    nf = len(f)
+    he = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    key = np.sort(he, axis=1)
+    owner = np.tile(np.arange(nf), 3)
+    order = np.lexsort((key[:, 1], key[:, 0]))
+    k_sorted = key[order]
+    same = (k_sorted[1:] == k_sorted[:-1]).all(axis=1)
+    a, b = owner[order][:-1][same], owner[order][1:][same]
+    e = k_sorted[:-1][same]
+    n = len(u)
+    cut = np.isin(e[:, 0] * n + e[:, 1], cuts[:, 0] * n + cuts[:, 1])
+    G = sp.coo_matrix((np.ones(int((~cut).sum())), (a[~cut], b[~cut])), shape=(nf, nf))
+    n_comp, comp = connected_components(G, directed=False)
+    face, _ = locator.locate(unit(u[f].mean(axis=1)))
+    tag_of_facet = face_tags[face]
+    comp_tag = np.zeros(n_comp, np.int64)
+    for c in range(n_comp):
+        comp_tag[c] = np.bincount(tag_of_facet[comp == c]).argmax()
+    return comp_tag[comp]
