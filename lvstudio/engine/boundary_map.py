@@ -85,14 +85,17 @@ def template_sphere(points: np.ndarray) -> np.ndarray:
 class _Regions:
     """The target split by tag, with one exact projector per part."""
 
-    def __init__(self, target: Target):
+    def __init__(self, target: Target, whole: SurfaceDistance | None = None):
         self.target = target
         surf = target.surface
         self.tags = np.unique(surf.face_tags)
-        self._dist = {
-            int(k): SurfaceDistance(Surface(surf.points, surf.faces[surf.face_tags == k]))
-            for k in self.tags
-        }
+        if len(self.tags) == 1 and whole is not None:  # one part: it is the whole target
+            self._dist = {int(self.tags[0]): whole}
+        else:
+            self._dist = {
+                int(k): SurfaceDistance(Surface(surf.points, surf.faces[surf.face_tags == k]))
+                for k in self.tags
+            }
 
     def project(self, tag: int):
         d = self._dist[int(tag)]
@@ -105,12 +108,14 @@ def map_boundary(
     u: np.ndarray,
     proxy: np.ndarray,
     *,
-    equalise: int = 300,
+    equalise: int = 30,
     relax: int = 20,
+    dist: SurfaceDistance | None = None,
 ) -> BoundaryMap:
     """Map the template's boundary (sphere positions ``u (nb, 3)``, topology ``bnd``) onto
     ``target`` through the target's sphere induced by ``proxy (nb, 3)``, the boundary's current
-    positions near the target (see the module docstring)."""
+    positions near the target (see the module docstring). ``dist`` is the target's distance
+    structure, if the caller has one already."""
     surf = target.surface
     s = induced_embedding(surf.points, proxy, u, bnd.local)
     s, flips = untangle_on_sphere(s, surf.faces)
@@ -138,7 +143,7 @@ def map_boundary(
         region[bnd.local[facet_region == k].ravel()] = k
     region[rim] = rim_tag[rim]
     x, face, _ = map_to_target(u, locator, surf.points)
-    parts = _Regions(target)
+    parts = _Regions(target, dist)
     wrong = (surf.face_tags[face] != region) & ~rim
     for k in np.unique(region[wrong]):
         sel = wrong & (region == k)

@@ -241,7 +241,7 @@ def _default_events(target: Target, params: FitParams, given: TetMesh | None):
     if params.snap.enabled and params.snap.method == "sphere":
         u, _ = untangle_on_sphere(template_sphere(fine.points[bnd.vertices]), bnd.local)
         bmap = map_boundary(
-            target, bnd, u, xb, equalise=params.snap.equalise, relax=params.snap.relax
+            target, bnd, u, xb, equalise=params.snap.equalise, relax=params.snap.relax, dist=dist
         )
         xb, facet_tags = bmap.points, bmap.facet_tags
         log.info("boundary map: %s", bmap.info)

@@ -207,7 +207,8 @@ def equalise_areas(
         return float((a + A * A / a).sum()), a
 
     e, a = energy(s)
-    if not np.isfinite(e):
+    e_min = 2.0 * float(A.sum())  # the energy of a perfectly area-preserving embedding
+    if not np.isfinite(e) or e < _GOOD_ENOUGH * e_min:
         return s
     # Sobolev (H1) gradient: smoothing the L2 gradient with (I + tau L)^-1 turns the local,
     # diffusion-slow descent into long-range moves (tau ~ the mesh's squared diameter in
@@ -216,7 +217,6 @@ def equalise_areas(
     L = sp.identity(n, format="csc") - adjacency(faces, n)
     smooth = spla.splu((sp.identity(n, format="csc") + 0.25 * np.sqrt(n) * L).tocsc())
     step = None
-    e_min = 2.0 * float(A.sum())  # the energy of a perfectly area-preserving embedding
     for _ in range(iterations):
         if e < _GOOD_ENOUGH * e_min:
             break
