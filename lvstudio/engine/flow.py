@@ -88,6 +88,12 @@ class BoundaryTopology:
         t = xb[self.local] - xb.mean(axis=0)
         return float(np.einsum("ij,ij->", t[:, 0], np.cross(t[:, 1], t[:, 2])) / 6.0)
 
+    def match_volume(self, xb: np.ndarray, volume: float) -> tuple[np.ndarray, float]:
+        """``xb`` offset along its normals so that it encloses ``volume`` (one Newton step on
+        ``V(xb + delta n) = volume``, ``dV/d delta`` = area), and the offset ``delta``."""
+        delta = (volume - self.enclosed_volume(xb)) / self.area(xb)
+        return xb + delta * self.normals(xb), float(delta)
+
     def area(self, xb: np.ndarray) -> float:
         t = xb[self.local]
         return float(

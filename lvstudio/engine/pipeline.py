@@ -264,9 +264,7 @@ def _default_events(target: Target, params: FitParams, given: TetMesh | None):
             )
     offset = 0.0
     if params.snap.enabled and params.snap.volume_match:
-        # One Newton step on V(xb + delta n) = V_target: dV/d(delta) = area.
-        offset = (target.volume - bnd.enclosed_volume(xb)) / bnd.area(xb)
-        xb = xb + offset * bnd.normals(xb)
+        xb, offset = bnd.match_volume(xb, target.volume)
     # The interior is solved once more from the undeformed template with the final boundary
     # displacement: the quality the flow lost along the way need not stay.
     points, ext_info = extend_in_increments(
@@ -327,21 +325,26 @@ def finish_events(mesh, target, dist, params, clock, outcome, history, extra=Non
 
     result = _finish(mesh, q, target, dist, params, clock, outcome, history, facet_tags)
     result.report |= extra or {}
-    yield Event(
+    yield done_event(result, "done")
+    return result
+
+
+def done_event(result: FitResult, what: str) -> Event:
+    """The ``done`` event of a finished fit (``what`` opens its message)."""
+    rep = result.report
+    return Event(
         "done",
-        f"done: {result.report['quality']['inverted']} inverted, "
-        f"fit max {result.report['fit']['max_rel']:.2e} L",
+        f"{what}: {rep['quality']['inverted']} inverted, fit max {rep['fit']['max_rel']:.2e} L",
         1.0,
         arrays={
-            "points": mesh.points,
-            "quality": q,
+            "points": result.mesh.points,
+            "quality": result.quality,
             "fit_error": result.fit_error,
             "facet_tags": result.facet_tags,
         },
-        scalars=_summary_scalars(result.report),
+        scalars=_summary_scalars(rep),
         meta={"mesh": "fine"},
     )
-    return result
 
 
 def _model(params: FitParams) -> str:

@@ -149,8 +149,7 @@ def follow_events(reference: FitResult, anchors: Anchors, target: Target, params
     if params.snap.volume_match:
         bnd = BoundaryTopology.of(ref)
         if np.array_equal(bnd.vertices, anchors.vertices):
-            offset = (target.volume - bnd.enclosed_volume(xb)) / bnd.area(xb)
-            xb = xb + offset * bnd.normals(xb)
+            xb, offset = bnd.match_volume(xb, target.volume)
     points, info = extend_in_increments(
         ref.points,
         ref.tets,

@@ -61,7 +61,7 @@ from .fem import P1Basis, condense, expand, mass
 from .flow import BoundaryTopology, FlowOutcome, FlowStep
 from .gvf import _system
 from .params import FitParams
-from .pipeline import FitResult, _Clock, _finish, _stage_row, _step_row, _summary_scalars
+from .pipeline import FitResult, _Clock, _finish, _stage_row, _step_row, done_event
 from .placement import apply_map, mesh_moments, placing_map
 from .solvers import SPDSolver
 from .target import Target
@@ -370,19 +370,5 @@ def thesis_events(
     }
     if not result.report["thesis"]["valid"]:
         log.warning("thesis mode: %d inverted cells in the result", result.n_inverted)
-    yield Event(
-        "done",
-        f"thesis mode done after {steps} steps ({reason}): "
-        f"{result.report['quality']['inverted']} inverted, "
-        f"fit max {result.report['fit']['max_rel']:.2e} L",
-        1.0,
-        arrays={
-            "points": mesh.points,
-            "quality": q,
-            "fit_error": result.fit_error,
-            "facet_tags": result.facet_tags,
-        },
-        scalars=_summary_scalars(result.report),
-        meta={"mesh": "fine"},
-    )
+    yield done_event(result, f"thesis mode done after {steps} steps ({reason})")
     return result
