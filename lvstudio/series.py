@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .api import file_sha256, fit
+from .api import check_output, file_sha256, fit
 from .engine.errors import InputError
 from .engine.events import Event, run_to_end
 from .engine.extract import extract_faces
@@ -214,6 +214,11 @@ class _SeriesOutput:
         if self.path.suffix.lower() != ".xdmf":
             raise InputError(f"{self.path}: a series is written as .xdmf")
         self.inputs = tuple(inputs)
+        check_output(self.path, self.inputs)
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            raise InputError(f"{self.path}: cannot create its folder: {err.strerror}") from None
         self._writer = None
 
     def append(self, fr: FitResult, t: float) -> None:
