@@ -47,11 +47,15 @@ from .target import Target
 
 log = logging.getLogger(__name__)
 
+#: A coverage pull is undone where it would leave a facet of mean ratio below this.
+_COVER_QUALITY = 0.25
+#: Boundary vertices on target faces bent more than this stay put during quality optimisation.
+_PIN_BEND = np.radians(15.0)
 #: Weight of the distance to the rim curve in the rim paths' edge costs (per edge length^2).
 _RIM_PENALTY = 20.0
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class BoundaryMap:
     """Where the template's boundary vertices go.
 
@@ -69,6 +73,20 @@ class BoundaryMap:
     rim: np.ndarray
     facet_tags: np.ndarray
     info: dict
+    parts: _Regions | None = None
+    #: (nb,) bool, vertices on strongly curved parts of the target (grooves, ridges), where
+    #: sliding would carry them off the feature they were placed to cover
+    pinned: np.ndarray | None = None
+
+    def sliding(self, boundary_vertices: np.ndarray, n_points: int, offset: float = 0.0):
+        """``(slide (n_points,) bool, projector)``: the boundary vertices that may slide on
+        their region during quality optimisation (all but the rim vertices), and the
+        projector that keeps them there (and ``offset`` off it)."""
+        region = np.full(n_points, -1, np.int32)
+        region[boundary_vertices] = self.region
+        slide = np.zeros(n_points, bool)
+        slide[boundary_vertices[~self.rim & ~self.pinned]] = True
+        return slide, RegionProjector(self.parts, region, offset)
 
 
 def template_sphere(points: np.ndarray) -> np.ndarray:
@@ -89,17 +107,45 @@ class _Regions:
         self.target = target
         surf = target.surface
         self.tags = np.unique(surf.face_tags)
-        if len(self.tags) == 1 and whole is not None:  # one part: it is the whole target
-            self._dist = {int(self.tags[0]): whole}
+        self.whole = whole if whole is not None else SurfaceDistance(surf)
+        if len(self.tags) == 1:  # one part: it is the whole target
+            self._dist = {int(self.tags[0]): self.whole}
         else:
             self._dist = {
                 int(k): SurfaceDistance(Surface(surf.points, surf.faces[surf.face_tags == k]))
                 for k in self.tags
             }
 
-    def project(self, tag: int):
+    def project(self, tag: int, offset: float = 0.0):
+        """Closest points on part ``tag``, moved ``offset`` along that part's normal."""
         d = self._dist[int(tag)]
-        return lambda p: d.query(p).closest
+        normals = d.surface.face_normals
+
+        def onto(p: np.ndarray) -> np.ndarray:
+            res = d.query(p)
+            return res.closest + offset * normals[res.face] if offset else res.closest
+
+        return onto
+
+
+class RegionProjector:
+    """Projects each boundary vertex onto its own region of the target (``by_vertex``), for
+    the optimiser's sliding boundary vertices; ``offset`` keeps the volume-matching offset."""
+
+    by_vertex = True
+
+    def __init__(self, parts: _Regions, region: np.ndarray, offset: float = 0.0):
+        self.parts = parts
+        self.region = region  # (n_mesh,) target tag of every boundary vertex, -1 inside
+        self._onto = {int(k): parts.project(k, offset) for k in parts.tags}
+
+    def __call__(self, points: np.ndarray, vertices: np.ndarray) -> np.ndarray:
+        out = np.array(points, dtype=np.float64)
+        tags = self.region[vertices]
+        for k in np.unique(tags):
+            sel = tags == k
+            out[sel] = self._onto[int(k)](points[sel])
+        return out
 
 
 def map_boundary(
@@ -153,16 +199,23 @@ def map_boundary(
         for k in np.unique(region):
             mine = (region == k) & ~rim
             x = relax_on_surface(x, bnd.local, parts.project(k), iterations=relax, fixed=~mine)
+    apex = _apex_vertex(x, target, region, rim)
+    if apex is not None:
+        x[apex[0]] = surf.points[apex[1]]
     x, info["coverage"] = _cover(x, bnd.local, region, rim, target, parts)
     info["rim_vertices"] = int(rim.sum())
     info["regions"] = {int(k): int((facet_region == k).sum()) for k in np.unique(facet_region)}
-    return BoundaryMap(x, region, rim, facet_region.astype(np.int32), info)
+    bend = face_bend(surf)
+    pinned = bend[parts.whole.query(x).face] > _PIN_BEND
+    if apex is not None:
+        pinned[apex[0]] = True
+        info["apex"] = surf.points[apex[1]].tolist()
+    info["pinned"] = int(pinned.sum())
+    return BoundaryMap(x, region, rim, facet_region.astype(np.int32), info, parts, pinned)
 
 
-def curvature_weighted_areas(surface: Surface, bend: float = np.radians(20.0)) -> np.ndarray:
-    """(k,) face areas times ``1 + (theta / bend)^2``, ``theta`` the largest angle between a
-    face's normal and its neighbours': curved parts of the target (grooves, ridges) get more of
-    the template's vertices than their area alone would give them."""
+def face_bend(surface: Surface) -> np.ndarray:
+    """(k,) the largest angle between each face's normal and its neighbours', in radians."""
     from .topology import edge_table
 
     pairs = edge_table(surface.faces).partner_pairs() // 3
@@ -171,7 +224,33 @@ def curvature_weighted_areas(surface: Surface, bend: float = np.radians(20.0)) -
     worst = np.zeros(surface.n_faces)
     np.maximum.at(worst, pairs[:, 0], theta)
     np.maximum.at(worst, pairs[:, 1], theta)
-    return surface.face_areas * (1.0 + (worst / bend) ** 2)
+    return worst
+
+
+def curvature_weighted_areas(surface: Surface, bend: float = np.radians(20.0)) -> np.ndarray:
+    """(k,) face areas times ``1 + (theta / bend)^2`` (``theta`` from :func:`face_bend`):
+    curved parts of the target (grooves, ridges) get more of the template's vertices than
+    their area alone would give them."""
+    return surface.face_areas * (1.0 + (face_bend(surface) / bend) ** 2)
+
+
+def _apex_vertex(x, target: Target, region, rim) -> tuple[int, int] | None:
+    """``(template vertex, target vertex)`` for the apex landmark: the target's wall vertex
+    farthest from the orifices' mean centroid (a capped LV's base), and the template's
+    movable wall vertex nearest to it. ``None`` without caps (no base to measure from).
+
+    A pointed apex (end-systole) is a single point of high curvature that an even spread of
+    template vertices straddles; putting one vertex on it keeps the tip in the mesh.
+    """
+    if not target.caps:
+        return None
+    surf = target.surface
+    base = np.mean([c.centroid for c in target.caps], axis=0)
+    wall = np.unique(surf.faces[surf.face_tags == WALL])
+    tip = wall[np.argmax(np.linalg.norm(surf.points[wall] - base, axis=1))]
+    cand = np.flatnonzero((region == WALL) & ~rim)
+    near = cand[np.argmin(np.linalg.norm(x[cand] - surf.points[tip], axis=1))]
+    return int(near), int(tip)
 
 
 def _cover(x, faces, region, rim, target: Target, parts: _Regions, rounds: int = 10):
@@ -207,7 +286,7 @@ def _cover(x, faces, region, rim, target: Target, parts: _Regions, rounds: int =
         for k in np.unique(region[moved]):
             sel = moved[region[moved] == k]
             trial[sel] = parts.project(k)(trial[sel])
-        bad = _folded(trial, faces, x) | (_facet_quality(trial, faces) < 0.25)
+        bad = _folded(trial, faces, x) | (_facet_quality(trial, faces) < _COVER_QUALITY)
         undo = np.zeros(len(x), bool)
         undo[faces[bad].ravel()] = True
         trial[undo] = x[undo]

@@ -40,6 +40,16 @@ log = logging.getLogger(__name__)
 
 Projector = Callable[[np.ndarray], np.ndarray]
 
+
+def project_points(project: Projector, points: np.ndarray, vertices: np.ndarray) -> np.ndarray:
+    """``project(points)``; or ``project(points, vertices)`` for a projector whose attribute
+    ``by_vertex`` is true -- one that projects each vertex onto its own part of the target
+    (a region between rims), which the position alone cannot tell near a rim."""
+    if getattr(project, "by_vertex", False):
+        return project(points, vertices)
+    return project(points)
+
+
 # Even permutations putting local vertex k first: the other three keep the cell's orientation.
 _STAR = np.array([[0, 1, 2, 3], [1, 0, 3, 2], [2, 3, 0, 1], [3, 2, 1, 0]])
 # Step fractions of the line search, longest first.
@@ -273,7 +283,8 @@ def _sweep(points: np.ndarray, star: _Star, normals, cfg: _Setting) -> np.ndarra
         y = step * d[idx]
         slid = sl[idx]
         if slid.any():
-            y[slid] = cfg.project(x0[idx[slid]] + y[slid]) - x0[idx[slid]]
+            ids = star.vertices[idx[slid]]
+            y[slid] = project_points(cfg.project, x0[idx[slid]] + y[slid], ids) - x0[idx[slid]]
         slot[idx] = np.arange(len(idx))
         sub = slot[star.owner[rows]]
         sub_t = t if len(idx) == k else t.take(rows)
@@ -451,7 +462,7 @@ def relax_on_surface(
         d = step * (centroid - x)
         d -= np.einsum("ij,ij->i", d, normals)[:, None] * normals
         cand = x.copy()
-        cand[movable] = project(x[movable] + d[movable])
+        cand[movable] = project_points(project, x[movable] + d[movable], np.flatnonzero(movable))
         # A triangle folds when its normal turns against the mean normal of its vertices.
         up = normals[faces].sum(axis=1)
         good = np.einsum("ij,ij->i", _face_normals(x, faces), up) > 0

@@ -237,7 +237,7 @@ def _default_events(target: Target, params: FitParams, given: TetMesh | None):
         flowed = outcome.points
     bnd = BoundaryTopology.of(fine)
     xb = flowed[bnd.vertices]
-    facet_tags = None
+    facet_tags = bmap = None
     if params.snap.enabled and params.snap.method == "sphere":
         u, _ = untangle_on_sphere(template_sphere(fine.points[bnd.vertices]), bnd.local)
         bmap = map_boundary(
@@ -289,18 +289,21 @@ def _default_events(target: Target, params: FitParams, given: TetMesh | None):
     )
 
     extra = {"snap": {"volume_offset": offset, "volume_offset_rel": offset / L, **ext_info}}
+    slide = None if bmap is None else bmap.sliding(bnd.vertices, mesh.n_points, offset)
     return (
         yield from finish_events(
-            mesh, target, dist, params, clock, outcome, history, extra, facet_tags
+            mesh, target, dist, params, clock, outcome, history, extra, facet_tags, slide
         )
     )
 
 
-def finish_events(mesh, target, dist, params, clock, outcome, history, extra=None, facet_tags=None):
+def finish_events(
+    mesh, target, dist, params, clock, outcome, history, extra=None, facet_tags=None, slide=None
+):
     """The common end of every fit: untangle if needed, optimise quality with the boundary
-    fixed, tag the facets (by the boundary map's regions if given, else by the nearest target
-    face), measure; yields the ``smooth`` and ``done`` events and returns the
-    :class:`FitResult`."""
+    fixed (or, with ``slide = (mask, projector)``, sliding on the target), tag the facets (by
+    the boundary map's regions if given, else by the nearest target face), measure; yields
+    the ``smooth`` and ``done`` events and returns the :class:`FitResult`."""
     bnd = BoundaryTopology.of(mesh)
 
     def fit_of(x: np.ndarray) -> np.ndarray:
@@ -308,10 +311,14 @@ def finish_events(mesh, target, dist, params, clock, outcome, history, extra=Non
 
     free = np.ones(mesh.n_points, dtype=bool)
     free[bnd.vertices] = False
+    project = None
+    if slide is not None:  # boundary vertices slide on their own region of the target
+        free |= slide[0]
+        project = slide[1]
     if (mean_ratio(mesh.points, mesh.tets) <= 0).any():
-        mesh = untangle(mesh, free)
+        mesh = untangle(mesh, free, project=project)
     if params.smooth.iterations:
-        mesh = smooth_quality(mesh, free, params.smooth.iterations)
+        mesh = smooth_quality(mesh, free, params.smooth.iterations, project=project)
     q = mean_ratio(mesh.points, mesh.tets)
     history.append(_stage_row("smooth", len(history) + 1, mesh, q, bnd, fit_of))
     clock.lap("smooth")
