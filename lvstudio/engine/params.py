@@ -78,6 +78,13 @@ class GVFParams:
     alpha: float = _p(0.2, "GVF smoothing weight alpha (dimensionless)", "", 1e-6, 1e3)
     h: float = _p(0.5, "background grid spacing", "sigma", 0.05, 4.0)
     margin: float = _p(0.15, "background padding around the template and the target", "L", 0.0, 5.0)
+    adaptive: bool = _p(
+        False,
+        "build the background adaptively, refining where the GVF's a posteriori error "
+        "estimate is large (needs the exact distance and the steady GVF)",
+    )
+    h_coarse: float = _p(2.0, "coarse grid spacing of an adaptive background", "sigma", 0.1, 16.0)
+    budget: int = _p(60_000, "vertex budget of an adaptive background", "", 1000, 10**7)
     method: str = _p(
         "steady",
         "solve the steady state directly, or pseudo-time step it as the thesis does",

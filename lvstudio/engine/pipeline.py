@@ -41,7 +41,7 @@ from .boundary_map import map_boundary, template_sphere
 from .distance import SurfaceDistance
 from .edgemap import edge_map
 from .eikonal import solve_eikonal
-from .errors import FitError
+from .errors import FitError, ParameterError
 from .events import Event
 from .extension import extend_in_increments
 from .flow import BoundaryTopology, gvf_flow
@@ -57,6 +57,9 @@ from .target import Target
 from .tetmesh import TetMesh, dihedral_angles, mean_ratio
 
 log = logging.getLogger(__name__)
+
+#: Boundary vertices of cells below this quality may slide on the target while optimising.
+_SLIDE_BELOW = 0.35
 
 
 @dataclass
@@ -163,37 +166,12 @@ def _default_events(target: Target, params: FitParams, given: TetMesh | None):
     # -- background fields ----------------------------------------------------------------
     lo = np.minimum(target.surface.points.min(axis=0), moving.points.min(axis=0))
     hi = np.maximum(target.surface.points.max(axis=0), moving.points.max(axis=0))
-    grid = BoxGrid.around(lo, hi, params.gvf.h * sigma, margin=params.gvf.margin * L)
-    bg = grid.mesh
-    clock.lap("background")
-    yield Event(
-        "background",
-        f"background grid {grid.shape[0]}x{grid.shape[1]}x{grid.shape[2]} cubes, "
-        f"{grid.n_points} vertices",
-        progress=0.08,
-        meta={"origin": grid.origin.tolist(), "h": grid.h, "shape": list(grid.shape)},
-    )
-    if params.distance.method == "exact":
-        g = dist.query(bg.points).distance
+    if params.gvf.adaptive:
+        grid, U, bg_info = yield from _adaptive_fields(
+            target, dist, lo, hi, sigma, L, params, clock
+        )
     else:
-        g = solve_eikonal(bg, target.surface, beta=params.distance.eikonal_beta * grid.h).g
-    clock.lap("distance")
-    yield Event("distance", f"distance ({params.distance.method})", 0.15, arrays={"g": g})
-    f = edge_map(g, sigma, normalise=params.edge.normalise)
-    clock.lap("edge_map")
-    yield Event("edge_map", f"edge map, sigma = {sigma:.4g}", 0.17, arrays={"f": f})
-    gvf = solve_gvf(
-        bg,
-        f,
-        params.gvf.alpha,
-        fixed_boundary=grid.is_boundary_point,
-        method=params.gvf.method,
-        dt=params.gvf.dt * L**2,
-        max_steps=params.gvf.max_time_steps,
-    )
-    U = gvf.U
-    clock.lap("gvf")
-    yield Event("gvf", f"GVF ({params.gvf.method})", 0.25, arrays={"U": U})
+        grid, U, bg_info = yield from _uniform_fields(target, dist, lo, hi, sigma, L, params, clock)
 
     # -- flow -----------------------------------------------------------------------------
     def force(x: np.ndarray) -> np.ndarray:
@@ -288,7 +266,10 @@ def _default_events(target: Target, params: FitParams, given: TetMesh | None):
         meta={"mesh": "fine", "volume_offset": offset, **ext_info},
     )
 
-    extra = {"snap": {"volume_offset": offset, "volume_offset_rel": offset / L, **ext_info}}
+    extra = {
+        "snap": {"volume_offset": offset, "volume_offset_rel": offset / L, **ext_info},
+        "background": bg_info,
+    }
     slide = None if bmap is None else bmap.sliding(bnd.vertices, mesh.n_points, offset)
     return (
         yield from finish_events(
@@ -312,8 +293,13 @@ def finish_events(
     free = np.ones(mesh.n_points, dtype=bool)
     free[bnd.vertices] = False
     project = None
-    if slide is not None:  # boundary vertices slide on their own region of the target
-        free |= slide[0]
+    if slide is not None:
+        # Boundary vertices of poor cells slide on their own region of the target; the rest
+        # stay where the boundary map put them, which is what covers the target.
+        q0 = mean_ratio(mesh.points, mesh.tets)
+        near_poor = np.zeros(mesh.n_points, dtype=bool)
+        near_poor[mesh.tets[q0 < _SLIDE_BELOW].ravel()] = True
+        free |= slide[0] & near_poor
         project = slide[1]
     if (mean_ratio(mesh.points, mesh.tets) <= 0).any():
         mesh = untangle(mesh, free, project=project)
@@ -352,6 +338,84 @@ def done_event(result: FitResult, what: str) -> Event:
         scalars=_summary_scalars(rep),
         meta={"mesh": "fine"},
     )
+
+
+def _uniform_fields(target, dist, lo, hi, sigma, L, params, clock):
+    """Distance, edge map and GVF on a uniform Kuhn grid (yields their events)."""
+    grid = BoxGrid.around(lo, hi, params.gvf.h * sigma, margin=params.gvf.margin * L)
+    bg = grid.mesh
+    clock.lap("background")
+    yield Event(
+        "background",
+        f"background grid {grid.shape[0]}x{grid.shape[1]}x{grid.shape[2]} cubes, "
+        f"{grid.n_points} vertices",
+        progress=0.08,
+        meta={"origin": grid.origin.tolist(), "h": grid.h, "shape": list(grid.shape)},
+    )
+    if params.distance.method == "exact":
+        g = dist.query(bg.points).distance
+    else:
+        g = solve_eikonal(bg, target.surface, beta=params.distance.eikonal_beta * grid.h).g
+    clock.lap("distance")
+    yield Event("distance", f"distance ({params.distance.method})", 0.15, arrays={"g": g})
+    f = edge_map(g, sigma, normalise=params.edge.normalise)
+    clock.lap("edge_map")
+    yield Event("edge_map", f"edge map, sigma = {sigma:.4g}", 0.17, arrays={"f": f})
+    gvf = solve_gvf(
+        bg,
+        f,
+        params.gvf.alpha,
+        fixed_boundary=grid.is_boundary_point,
+        method=params.gvf.method,
+        dt=params.gvf.dt * L**2,
+        max_steps=params.gvf.max_time_steps,
+    )
+    clock.lap("gvf")
+    yield Event("gvf", f"GVF ({params.gvf.method})", 0.25, arrays={"U": gvf.U})
+    return grid, gvf.U, {"adaptive": False, "n_points": grid.n_points}
+
+
+def _adaptive_fields(target, dist, lo, hi, sigma, L, params, clock):
+    """The same fields on a background refined where the GVF's error estimate is large
+    (:func:`lvstudio.engine.adapt.adaptive_background`); yields the same events, the
+    background event carrying the refined mesh (``bg_points``, ``bg_tets``)."""
+    from .adapt import adaptive_background
+
+    if params.distance.method != "exact" or params.gvf.method != "steady":
+        raise ParameterError(
+            "gvf.adaptive = true needs distance.method = exact and gvf.method = steady"
+        )
+    grid, U, rep = adaptive_background(
+        dist,
+        lo,
+        hi,
+        params.gvf.h_coarse * sigma,
+        sigma,
+        params.gvf.alpha,
+        margin=params.gvf.margin * L,
+        h_min=params.gvf.h * sigma,
+        budget=params.gvf.budget,
+        normalise=params.edge.normalise,
+    )
+    clock.lap("background")
+    info = {"adaptive": True, "n_points": grid.n_points, **rep.as_dict()}
+    yield Event(
+        "background",
+        f"adaptive background: {grid.n_points} vertices after {len(rep.levels)} levels "
+        f"({rep.stopped})",
+        progress=0.2,
+        arrays={"bg_points": grid.mesh.points, "bg_tets": grid.mesh.tets},
+        meta={
+            "origin": grid.origin.tolist(),
+            "h": grid.h,
+            "shape": list(grid.shape),
+            "adaptive": True,
+        },
+    )
+    yield Event("distance", "distance (exact)", 0.21, arrays={"g": rep.g})
+    yield Event("edge_map", f"edge map, sigma = {sigma:.4g}", 0.22, arrays={"f": rep.f})
+    yield Event("gvf", "GVF (steady, adaptive background)", 0.25, arrays={"U": U})
+    return grid, U, info
 
 
 def _model(params: FitParams) -> str:
