@@ -88,11 +88,39 @@ def frame_targets(
     first = make_target(first_surface, faces=faces, labels=labels, one_based=one_based)
     targets = [first]
     for path in paths[1:]:
-        surface = read_surface(path)
-        check_same_connectivity(first_surface, surface, str(path))
-        wall = extract_faces(surface, faces=faces, labels=labels, one_based=one_based)
-        targets.append(follow_target(first, wall.surface.points))
+        targets.append(frame_target(first_surface, first, path, faces, labels, one_based))
     return paths, targets
+
+
+def frame_target(
+    first_surface, first: Target, path, faces=None, labels=None, one_based=False
+) -> Target:
+    """Frame ``path``'s target with frame 0's faces and caps (its surface must have frame 0's
+    connectivity: an :class:`InputError` naming the frame otherwise)."""
+    surface = read_surface(path)
+    check_same_connectivity(first_surface, surface, str(path))
+    wall = extract_faces(surface, faces=faces, labels=labels, one_based=one_based)
+    return follow_target(first, wall.surface.points)
+
+
+def follow(
+    reference: FitResult,
+    anchors: Anchors,
+    target: Target,
+    params: FitParams,
+    name: str,
+    allow_invalid: bool = False,
+    on_event=None,
+) -> FitResult:
+    """One frame following ``reference`` by surface correspondence; a result with inverted
+    cells is an :class:`InputError` naming the frame unless ``allow_invalid``."""
+    res = run_to_end(follow_events(reference, anchors, target, params), on_event)
+    if res.n_inverted and not allow_invalid:
+        raise InputError(
+            f"{name}: following the reference leaves {res.n_inverted} inverted cells; "
+            "nothing written for it (earlier frames are kept)"
+        )
+    return res
 
 
 def fit_series(
@@ -146,14 +174,8 @@ def fit_series(
         for k in range(1, len(paths)):
             t0 = time.perf_counter()
             ref = first if from_first else fits[-1]
-            gen = follow_events(ref, anchors, targets[k], params)
-            res = run_to_end(gen, None if on_event is None else (lambda ev, k=k: on_event(k, ev)))
-            if res.n_inverted and not allow_invalid:
-                raise InputError(
-                    f"{paths[k]}: following frame {k - 1 if not from_first else 0} leaves "
-                    f"{res.n_inverted} inverted cells; nothing more written "
-                    "(the frames before it are in the series)"
-                )
+            cb = None if on_event is None else (lambda ev, k=k: on_event(k, ev))
+            res = follow(ref, anchors, targets[k], params, str(paths[k]), allow_invalid, cb)
             seconds.append(time.perf_counter() - t0)
             fits.append(res)
             if writer:
