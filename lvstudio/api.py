@@ -196,6 +196,7 @@ def fit_file(
     allow_invalid: bool = False,
     on_event: Callable[[Event], None] | None = None,
     gmsh_version: str | None = None,
+    one_based: bool = False,
 ) -> dict:
     """Read, extract, cap, fit and write one frame; returns the report that was written.
 
@@ -205,9 +206,7 @@ def fit_file(
     check_output(output_path, (input_path,))
     params = params or FitParams()
     result = fit(
-        input_path,
-        faces,
-        labels=labels,
+        load_target(input_path, faces=faces, labels=labels, one_based=one_based),
         params=params,
         template=template,
         on_event=on_event,

@@ -187,6 +187,89 @@ def fit_series(
     return result
 
 
+def fit_series_parallel(
+    frames: Sequence[str | os.PathLike],
+    faces: str | None = None,
+    *,
+    labels: Sequence[int] | None = None,
+    output: str | os.PathLike,
+    params: FitParams | None = None,
+    workers: int = 2,
+    times: Sequence[float] | None = None,
+    on_frame: Callable[[dict], None] | None = None,
+    allow_invalid: bool = False,
+) -> SeriesResult:
+    """:func:`fit_series` with ``from_first``, frames 1.. run in ``workers`` processes.
+
+    Each frame is written as ``<stem>_frames/<name>.vtu`` (+ report) the moment it is done;
+    the XDMF series is assembled from them at the end. The meshes are the in-process
+    ``from_first`` ones, byte for byte: the same deterministic code on the same inputs.
+    ``on_frame`` gets each frame's summary row as it finishes.
+    """
+    from .workers.batch import FitSettings, plan_batch
+    from .workers.executors import LocalExecutor
+    from .workers.series import SERIES_PRELOAD, iter_correspondence
+
+    params = params or FitParams()
+    paths, targets = frame_targets(frames, faces, labels)
+    out = _SeriesOutput(output, paths)
+    t = np.arange(len(paths), dtype=float) if times is None else np.asarray(times, float)
+    plan = plan_batch(paths, out.path.with_name(out.path.stem + "_frames"))
+    settings = FitSettings(
+        params, faces=faces, labels=list(labels) if labels else None, allow_invalid=allow_invalid
+    )
+    rows = {}
+    with LocalExecutor(workers, preload=SERIES_PRELOAD) as ex:
+        for row in iter_correspondence(plan, settings, ex, "from-first", chunks=workers):
+            rows[row["frame"]] = row
+            if on_frame is not None:
+                on_frame(row)
+    bad = [r for r in rows.values() if r["status"] != "ok"]
+    if bad:
+        raise InputError(
+            "; ".join(f"{r['frame']}: {r['error'] or r['status']}" for r in bad)
+            + " (the frames that succeeded are in "
+            + str(plan[0].output.parent)
+            + ")"
+        )
+    fits = [load_fit(f.output) for f in plan]
+    for fr, tk in zip(fits, t, strict=True):
+        out.append(fr, tk)
+    result = SeriesResult(paths, fits, targets, t)
+    seconds = [rows[f.name]["time_s"] for f in plan]
+    result.report = series_report(result, params, seconds, True)
+    out.close(result.report)
+    return result
+
+
+def load_fit(path: str | os.PathLike) -> FitResult:
+    """A fit written by :func:`lvstudio.api.write_fit` as ``.vtu`` (+ its ``.json`` report)."""
+    import json
+
+    import meshio
+
+    from .engine.tetmesh import TetMesh
+
+    path = Path(path)
+    m = meshio.vtu.read(str(path))
+    blocks = {c.type: i for i, c in enumerate(m.cells)}
+    tets = m.cells[blocks["tetra"]].data.astype(np.int64)
+    facets = m.cells[blocks["triangle"]].data.astype(np.int64)
+    tags = np.asarray(m.cell_data["tag"][blocks["triangle"]], dtype=np.int32)
+    quality = np.asarray(m.cell_data["quality"][blocks["tetra"]], dtype=np.float64)
+    report = json.loads(path.with_suffix(".json").read_text(encoding="utf-8"))
+    markers = {int(k): v for k, v in report["target"]["markers"].items()}
+    return FitResult(
+        TetMesh(np.asarray(m.points, np.float64), tets),
+        facets,
+        tags,
+        markers,
+        np.asarray(m.point_data["fit_error"], np.float64),
+        quality,
+        report,
+    )
+
+
 def series_report(result: SeriesResult, params: FitParams, seconds, from_first: bool) -> dict:
     from lvstudio import __version__
 

@@ -52,6 +52,7 @@ def run(args: argparse.Namespace) -> int:
             allow_invalid=args.allow_invalid,
             on_event=on_event,
             gmsh_version=args.msh_version,
+            one_based=args.one_based,
         )
     if not args.quiet:
         print(format_summary(report))

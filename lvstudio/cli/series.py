@@ -39,6 +39,13 @@ def add_parser(sub) -> None:
     p.add_argument(
         "--allow-invalid", action="store_true", help="keep going past frames with inverted cells"
     )
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        metavar="N",
+        help="fit the frames after the first in N processes (implies --from-first)",
+    )
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar or table")
     p.set_defaults(func=run)
 
@@ -68,6 +75,21 @@ def run(args: argparse.Namespace) -> int:
         def on_event(k, ev):
             bar(replace(ev, progress=(k + ev.progress) / n, message=f"frame {k}: {ev.message}"))
 
+        if args.workers > 1:
+            from lvstudio.series import fit_series_parallel
+
+            res = fit_series_parallel(
+                frames,
+                args.faces,
+                labels=args.labels,
+                output=args.output,
+                params=params,
+                workers=args.workers,
+                allow_invalid=args.allow_invalid,
+            )
+            if not args.quiet:
+                print(format_table(res.report))
+            return 0
         res = fit_series(
             frames,
             args.faces,
