@@ -34,8 +34,8 @@ def add_parser(sub) -> None:
     e.add_argument(
         "--level",
         type=int,
-        default=6,
-        help="target triangulation: 20*4^LEVEL faces (default 6: 81,920)",
+        default=5,
+        help="target triangulation: 20*4^LEVEL faces (default 5: 20,480; its own error is ~1e-4 L)",
     )
     e.add_argument("-o", "--output", type=Path, help="folder for the mesh, report and plot")
     e.add_argument("-q", "--quiet", action="store_true", help="final figures only")
