@@ -85,27 +85,38 @@ class _Pattern:
         return sp.csr_matrix((data, self.indices, self.indptr), shape=(self.n, self.n))
 
 
-_PATTERNS: dict[tuple[int, int, int], tuple[weakref.ref, _Pattern]] = {}
+_PATTERNS: dict[tuple[int, int, int], tuple[weakref.ref, _Pattern | None]] = {}
 
 
-def _pattern(dofs: np.ndarray, n: int) -> _Pattern:
+def _pattern(dofs: np.ndarray, n: int) -> _Pattern | None:
     """The cached pattern of ``dofs`` (keyed by the array object: meshes made with
-    ``TetMesh.with_points`` share their read-only ``tets`` array and so their pattern)."""
+    ``TetMesh.with_points`` share their read-only ``tets`` array and so their pattern), or
+    ``None`` the first time a connectivity is seen: building a pattern costs about three
+    COO assemblies, so it pays only for a connectivity that is assembled again."""
     key = (id(dofs), n, dofs.shape[1])
     hit = _PATTERNS.get(key)
     if hit is not None and hit[0]() is dofs:
+        if hit[1] is None:
+            hit = _PATTERNS[key] = (hit[0], _Pattern(dofs, n))
         return hit[1]
-    pat = _Pattern(dofs, n)
     if not dofs.flags.writeable:  # a mutable array could change under the cache
         for k in [k for k, (ref, _) in _PATTERNS.items() if ref() is None]:
             del _PATTERNS[k]
-        _PATTERNS[key] = (weakref.ref(dofs), pat)
-    return pat
+        _PATTERNS[key] = (weakref.ref(dofs), None)
+    return None
 
 
 def assemble(tets: np.ndarray, local: np.ndarray, n: int) -> sp.csr_matrix:
     """Sum local matrices ``local (m, k, k)`` of the cells ``tets (m, k)`` into ``(n, n)``."""
-    return _pattern(tets, n).matrix(local)
+    pat = _pattern(tets, n)
+    if pat is not None:
+        return pat.matrix(local)
+    k = tets.shape[1]
+    rows = np.repeat(tets, k, axis=1).ravel()
+    cols = np.tile(tets, (1, k)).ravel()
+    A = sp.coo_matrix((local.ravel(), (rows, cols)), shape=(n, n)).tocsr()
+    A.sum_duplicates()
+    return A
 
 
 def assemble_vector(tets: np.ndarray, local: np.ndarray, n: int) -> np.ndarray:
@@ -197,7 +208,7 @@ def elasticity(basis: P1Basis, lam=0.0, mu=1.0) -> sp.csr_matrix:
         + np.einsum("k,kib,kja->kiajb", mw, G, G)
         + np.einsum("k,kia,kjb->kiajb", lw, G, G)
     ).reshape(m, 12, 12)
-    return _pattern(_vector_dofs(basis.mesh.tets), 3 * basis.n).matrix(local)
+    return assemble(_vector_dofs(basis.mesh.tets), local, 3 * basis.n)
 
 
 def _vector_dofs(tets: np.ndarray) -> np.ndarray:

@@ -130,6 +130,8 @@ _W = np.array(
     [[1.0, 0.5, 0.5], [0.0, np.sqrt(3) / 2, np.sqrt(3) / 6], [0.0, 0.0, np.sqrt(2.0 / 3.0)]]
 )
 _W_INV = np.linalg.inv(_W)
+_M = _W_INV @ _W_INV.T  # ||E W^-1||_F^2 = sum_ij M_ij (e_i . e_j) for the edge columns e
+_DET_W_INV = float(np.linalg.det(_W_INV))
 
 
 def mean_ratio(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
@@ -145,11 +147,13 @@ def mean_ratio(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
         ``mu`` for positively oriented cells; ``-mu`` for inverted ones and ``0`` for degenerate
         ones, so ``q <= 0`` counts the invalid cells.
     """
-    x = points[tets]
-    E = np.transpose(x[:, 1:] - x[:, :1], (0, 2, 1))
-    J = E @ _W_INV
-    det = np.linalg.det(J)
-    fro2 = np.einsum("kij,kij->k", J, J)
+    # det J = det E det W^-1 and ||J||_F^2 = tr(E M E^T) with M = W^-1 W^-T: no 3x3 inverse
+    # or determinant per cell, only the component-major products of signed_volumes.
+    X = points.T[:, tets]  # (3, m, 4)
+    a, b, c = (X[:, :, k] - X[:, :, 0] for k in (1, 2, 3))
+    det = (a * _cross(b, c)).sum(axis=0) * _DET_W_INV
+    cols = (a, b, c)
+    fro2 = sum(_M[i, j] * (cols[i] * cols[j]).sum(axis=0) for i in range(3) for j in range(3))
     with np.errstate(divide="ignore", invalid="ignore"):
         mu = 3.0 * np.abs(det) ** (2.0 / 3.0) / fro2
     mu = np.where(fro2 > 0, mu, 0.0)
