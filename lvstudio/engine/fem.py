@@ -85,38 +85,29 @@ class _Pattern:
         return sp.csr_matrix((data, self.indices, self.indptr), shape=(self.n, self.n))
 
 
-_PATTERNS: dict[tuple[int, int, int], tuple[weakref.ref, _Pattern | None]] = {}
+_PATTERNS: dict[tuple[int, int, int], tuple[weakref.ref, _Pattern]] = {}
 
 
-def _pattern(dofs: np.ndarray, n: int) -> _Pattern | None:
-    """The cached pattern of ``dofs`` (keyed by the array object: meshes made with
-    ``TetMesh.with_points`` share their read-only ``tets`` array and so their pattern), or
-    ``None`` the first time a connectivity is seen: building a pattern costs about three
-    COO assemblies, so it pays only for a connectivity that is assembled again."""
+def _pattern(dofs: np.ndarray, n: int) -> _Pattern:
+    """The pattern of ``dofs``, cached for read-only arrays (keyed by the array object:
+    meshes made with ``TetMesh.with_points`` share their read-only ``tets`` array and so
+    their pattern). Every assembly goes through a pattern, cached or not, so that a matrix
+    is summed in the same order, to the last bit, the first time and every time after."""
     key = (id(dofs), n, dofs.shape[1])
     hit = _PATTERNS.get(key)
     if hit is not None and hit[0]() is dofs:
-        if hit[1] is None:
-            hit = _PATTERNS[key] = (hit[0], _Pattern(dofs, n))
         return hit[1]
+    pat = _Pattern(dofs, n)
     if not dofs.flags.writeable:  # a mutable array could change under the cache
         for k in [k for k, (ref, _) in _PATTERNS.items() if ref() is None]:
             del _PATTERNS[k]
-        _PATTERNS[key] = (weakref.ref(dofs), None)
-    return None
+        _PATTERNS[key] = (weakref.ref(dofs), pat)
+    return pat
 
 
 def assemble(tets: np.ndarray, local: np.ndarray, n: int) -> sp.csr_matrix:
     """Sum local matrices ``local (m, k, k)`` of the cells ``tets (m, k)`` into ``(n, n)``."""
-    pat = _pattern(tets, n)
-    if pat is not None:
-        return pat.matrix(local)
-    k = tets.shape[1]
-    rows = np.repeat(tets, k, axis=1).ravel()
-    cols = np.tile(tets, (1, k)).ravel()
-    A = sp.coo_matrix((local.ravel(), (rows, cols)), shape=(n, n)).tocsr()
-    A.sum_duplicates()
-    return A
+    return _pattern(tets, n).matrix(local)
 
 
 def assemble_vector(tets: np.ndarray, local: np.ndarray, n: int) -> np.ndarray:
