@@ -42,7 +42,8 @@ def add_param_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--template",
         metavar="T",
-        help="template: 3.8k, 27.6k (default), 200k, or a tetrahedral mesh file",
+        help="template: auto (default: the ball or spheroid closest to the target's shape), "
+        "auto-3.8k, auto-200k, 27.6k (the ball), prolate2-27.6k, ... or a tet mesh file",
     )
 
 

@@ -42,7 +42,7 @@ from .sphere_map import (
     unit,
     untangle_on_sphere,
 )
-from .surface import WALL, Surface
+from .surface import WALL, Surface, barycentric
 from .target import Target
 
 log = logging.getLogger(__name__)
@@ -107,6 +107,7 @@ class _Regions:
         self.target = target
         surf = target.surface
         self.tags = np.unique(surf.face_tags)
+        self._normals: dict[int, np.ndarray] = {}
         self.whole = whole if whole is not None else SurfaceDistance(surf)
         if len(self.tags) == 1:  # one part: it is the whole target
             self._dist = {int(self.tags[0]): self.whole}
@@ -117,15 +118,33 @@ class _Regions:
             }
 
     def project(self, tag: int, offset: float = 0.0):
-        """Closest points on part ``tag``, moved ``offset`` along that part's normal."""
+        """Closest points on part ``tag``, moved ``offset`` along the part's normal there (the
+        barycentric blend of its area-weighted vertex normals: continuous across edges, so
+        points with one closest point get one image)."""
         d = self._dist[int(tag)]
-        normals = d.surface.face_normals
+        part = d.surface
 
         def onto(p: np.ndarray) -> np.ndarray:
             res = d.query(p)
-            return res.closest + offset * normals[res.face] if offset else res.closest
+            if not offset:
+                return res.closest
+            tri = part.faces[res.face]
+            bary = barycentric(res.closest, part.points[tri])
+            n = unit(np.einsum("qi,qid->qd", bary, self._vertex_normals(tag)[tri]))
+            return res.closest + offset * n
 
         return onto
+
+    def _vertex_normals(self, tag: int) -> np.ndarray:
+        if tag not in self._normals:
+            part = self._dist[int(tag)].surface
+            acc = np.zeros_like(part.points)
+            cross = part.face_cross
+            for k in range(3):
+                np.add.at(acc, part.faces[:, k], cross)
+            norm = np.linalg.norm(acc, axis=1, keepdims=True)
+            self._normals[tag] = np.divide(acc, norm, out=np.zeros_like(acc), where=norm > 0)
+        return self._normals[tag]
 
 
 class RegionProjector:
@@ -157,6 +176,7 @@ def map_boundary(
     equalise: int = 30,
     relax: int = 20,
     dist: SurfaceDistance | None = None,
+    cover: int = 25,
 ) -> BoundaryMap:
     """Map the template's boundary (sphere positions ``u (nb, 3)``, topology ``bnd``) onto
     ``target`` through the target's sphere induced by ``proxy (nb, 3)``, the boundary's current
@@ -202,7 +222,7 @@ def map_boundary(
     apex = _apex_vertex(x, target, region, rim)
     if apex is not None:
         x[apex[0]] = surf.points[apex[1]]
-    x, info["coverage"] = _cover(x, bnd.local, region, rim, target, parts)
+    x, info["coverage"] = _cover(x, bnd.local, region, rim, target, parts, cover)
     info["rim_vertices"] = int(rim.sum())
     info["regions"] = {int(k): int((facet_region == k).sum()) for k in np.unique(facet_region)}
     bend = face_bend(surf)
@@ -253,7 +273,7 @@ def _apex_vertex(x, target: Target, region, rim) -> tuple[int, int] | None:
     return int(near), int(tip)
 
 
-def _cover(x, faces, region, rim, target: Target, parts: _Regions, rounds: int = 10):
+def _cover(x, faces, region, rim, target: Target, parts: _Regions, rounds: int):
     """Pull mesh vertices towards the parts of the target the mesh does not cover yet.
 
     Each target vertex farther than a tenth of a mean edge from the mesh attracts its nearest
@@ -264,9 +284,11 @@ def _cover(x, faces, region, rim, target: Target, parts: _Regions, rounds: int =
     surf = target.surface
     h = float(np.linalg.norm(x[faces] - np.roll(x[faces], 1, axis=1), axis=2).mean())
     movable = np.flatnonzero(~rim)
-    # A target finer than the template says nothing more about coverage: two target points
-    # per mesh vertex suffice (every k-th, deterministic).
-    probe = surf.points[:: max(1, surf.n_points // (2 * len(x)))]
+    # The target's vertices and face centres (what the report's Hausdorff distance samples);
+    # a target much finer than the template says nothing more: at most four per mesh vertex
+    # (every k-th, deterministic).
+    probe = np.concatenate([surf.points, surf.triangles.mean(axis=1)])
+    probe = probe[:: max(1, len(probe) // (4 * len(x)))]
     gaps = []
     for _ in range(rounds):
         back = SurfaceDistance(Surface(x, faces)).query(probe)

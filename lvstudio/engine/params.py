@@ -35,8 +35,8 @@ class PlacementParams:
 
     method: str = _p(
         "inertia",
-        "how the template is placed: inertia ellipsoid of the target, landmarks, or as is",
-        choices=("inertia", "landmarks", "none"),
+        "how the template is placed: on the inertia ellipsoid of the target, or as it is",
+        choices=("inertia", "none"),
     )
     scale: float = _p(
         1.0, "template size relative to the volume-equivalent placement", "", 0.2, 5.0
@@ -144,9 +144,10 @@ class SnapParams:
         30, "area-equalising iterations of the target's sphere (sphere method)", "", 0, 10_000
     )
     cover: int = _p(
-        0,
-        "iterations of the two-way boundary fit before the snap, which makes the mesh cover "
-        "parts of the target no template vertex is nearest to (0: closest-point snap only)",
+        25,
+        "rounds in which parts of the target the mesh does not cover yet pull the nearest "
+        "boundary vertices (sphere method; closest method: iterations of a two-way fit); if "
+        "they leave inverted cells the map is made again without them (0: none)",
         "",
         0,
         1000,

@@ -60,6 +60,8 @@ log = logging.getLogger(__name__)
 
 #: Boundary vertices of cells below this quality may slide on the target while optimising.
 _SLIDE_BELOW = 0.35
+#: Rounds of widening the sliding boundary around cells the optimisation left inverted.
+_WIDEN_ROUNDS = 3
 
 
 @dataclass
@@ -214,99 +216,160 @@ def _default_events(target: Target, params: FitParams, given: TetMesh | None):
     else:
         flowed = outcome.points
     bnd = BoundaryTopology.of(fine)
-    xb = flowed[bnd.vertices]
-    facet_tags = bmap = None
-    if params.snap.enabled and params.snap.method == "sphere":
-        u, _ = untangle_on_sphere(template_sphere(fine.points[bnd.vertices]), bnd.local)
-        bmap = map_boundary(
-            target, bnd, u, xb, equalise=params.snap.equalise, relax=params.snap.relax, dist=dist
+    attempts = [params.snap.cover, 0] if params.snap.cover else [0]
+    for cover in attempts:
+        xb, facet_tags, bmap = _boundary_positions(fine, bnd, flowed, target, dist, params, cover)
+        offset = 0.0
+        if params.snap.enabled and params.snap.volume_match:
+            xb, offset = bnd.match_volume(xb, target.volume)
+        # The interior is solved once more from the undeformed template with the final
+        # boundary displacement: the quality the flow lost along the way need not stay.
+        points, ext_info = extend_in_increments(
+            fine.points,
+            fine.tets,
+            bnd.vertices,
+            xb,
+            increments=params.snap.increments,
+            p=params.flow.p,
+            model=_model(params),
         )
-        xb, facet_tags = bmap.points, bmap.facet_tags
-        log.info("boundary map: %s", bmap.info)
-    elif params.snap.enabled:
-        if params.snap.cover:
-            xb, cover_info = fit_boundary(
-                xb,
-                bnd.local,
-                bnd.umbrella,
-                target.surface,
-                dist,
-                iterations=params.snap.cover,
-                smoothness=params.snap.smoothness,
-            )
-            log.info("two-way fit: coverage %s", cover_info.coverage)
-        xb = dist.query(xb).closest
-        if params.snap.relax:
-            xb = relax_on_surface(
-                xb, bnd.local, lambda p: dist.query(p).closest, iterations=params.snap.relax
-            )
-    offset = 0.0
-    if params.snap.enabled and params.snap.volume_match:
-        xb, offset = bnd.match_volume(xb, target.volume)
-    # The interior is solved once more from the undeformed template with the final boundary
-    # displacement: the quality the flow lost along the way need not stay.
-    points, ext_info = extend_in_increments(
-        fine.points,
-        fine.tets,
-        bnd.vertices,
-        xb,
-        increments=params.snap.increments,
-        p=params.flow.p,
-        model=_model(params),
-    )
-    mesh = fine.with_points(points)
-    q = mean_ratio(mesh.points, mesh.tets)
-    history.append(_stage_row("snap", len(history) + 1, mesh, q, bnd, fit_of))
-    clock.lap("snap")
-    yield Event(
-        "snap",
-        f"snapped: min quality {q.min():.3f}, {int((q <= 0).sum())} inverted",
-        0.8,
-        arrays={"points": mesh.points, "quality": q},
-        meta={"mesh": "fine", "volume_offset": offset, **ext_info},
-    )
-
+        mesh = fine.with_points(points)
+        q = mean_ratio(mesh.points, mesh.tets)
+        history.append(_stage_row("snap", len(history) + 1, mesh, q, bnd, fit_of))
+        clock.lap("snap")
+        yield Event(
+            "snap",
+            f"snapped: min quality {q.min():.3f}, {int((q <= 0).sum())} inverted",
+            0.8,
+            arrays={"points": mesh.points, "quality": q},
+            meta={"mesh": "fine", "volume_offset": offset, "cover": cover, **ext_info},
+        )
+        slide = None if bmap is None else bmap.sliding(bnd.vertices, mesh.n_points, offset)
+        mesh = optimise(mesh, params, slide)
+        if cover == 0 or (mesh.quality() > 0).all():
+            break
+        # Coverage pulls can leave a cell no vertex move repairs: the plain map cannot.
+        yield Event(
+            "snap",
+            "inverted cells after the coverage pulls; mapping again without",
+            0.8,
+            level="warning",
+        )
     extra = {
-        "snap": {"volume_offset": offset, "volume_offset_rel": offset / L, **ext_info},
+        "snap": {
+            "volume_offset": offset,
+            "volume_offset_rel": offset / L,
+            "cover": cover,
+            **ext_info,
+        },
         "background": bg_info,
     }
-    slide = None if bmap is None else bmap.sliding(bnd.vertices, mesh.n_points, offset)
     return (
         yield from finish_events(
-            mesh, target, dist, params, clock, outcome, history, extra, facet_tags, slide
+            mesh, target, dist, params, clock, outcome, history, extra, facet_tags, optimised=True
         )
     )
 
 
-def finish_events(
-    mesh, target, dist, params, clock, outcome, history, extra=None, facet_tags=None, slide=None
-):
-    """The common end of every fit: untangle if needed, optimise quality with the boundary
-    fixed (or, with ``slide = (mask, projector)``, sliding on the target), tag the facets (by
-    the boundary map's regions if given, else by the nearest target face), measure; yields
-    the ``smooth`` and ``done`` events and returns the :class:`FitResult`."""
-    bnd = BoundaryTopology.of(mesh)
+def _boundary_positions(fine, bnd, flowed, target, dist, params, cover):
+    """Where the boundary vertices of the (flowed) template go on the target:
+    ``(xb (nb, 3), facet tags or None, boundary map or None)``."""
+    xb = flowed[bnd.vertices]
+    if not params.snap.enabled:
+        return xb, None, None
+    if params.snap.method == "sphere":
+        u, _ = untangle_on_sphere(template_sphere(fine.points[bnd.vertices]), bnd.local)
+        bmap = map_boundary(
+            target,
+            bnd,
+            u,
+            xb,
+            equalise=params.snap.equalise,
+            relax=params.snap.relax,
+            dist=dist,
+            cover=cover,
+        )
+        log.info("boundary map: %s", bmap.info)
+        return bmap.points, bmap.facet_tags, bmap
+    if cover:
+        xb, info = fit_boundary(
+            xb,
+            bnd.local,
+            bnd.umbrella,
+            target.surface,
+            dist,
+            iterations=cover,
+            smoothness=params.snap.smoothness,
+        )
+        log.info("two-way fit: coverage %s", info.coverage)
+    xb = dist.query(xb).closest
+    if params.snap.relax:
+        xb = relax_on_surface(
+            xb, bnd.local, lambda p: dist.query(p).closest, iterations=params.snap.relax
+        )
+    return xb, None, None
 
-    def fit_of(x: np.ndarray) -> np.ndarray:
-        return dist.query(x).distance
 
+def optimise(mesh: TetMesh, params: FitParams, slide=None) -> TetMesh:
+    """Untangle (if needed) and smooth the interior; with ``slide = (mask, projector)`` the
+    boundary vertices of poor cells may slide on their own region of the target too (the
+    rest stay where the boundary map put them, which is what covers the target)."""
+    bnd_v = mesh.boundary_vertices()
     free = np.ones(mesh.n_points, dtype=bool)
-    free[bnd.vertices] = False
+    free[bnd_v] = False
     project = None
+    q = mean_ratio(mesh.points, mesh.tets)
     if slide is not None:
-        # Boundary vertices of poor cells slide on their own region of the target; the rest
-        # stay where the boundary map put them, which is what covers the target.
-        q0 = mean_ratio(mesh.points, mesh.tets)
         near_poor = np.zeros(mesh.n_points, dtype=bool)
-        near_poor[mesh.tets[q0 < _SLIDE_BELOW].ravel()] = True
+        near_poor[mesh.tets[q < _SLIDE_BELOW].ravel()] = True
         free |= slide[0] & near_poor
         project = slide[1]
-    if (mean_ratio(mesh.points, mesh.tets) <= 0).any():
+    if (q <= 0).any():
         mesh = untangle(mesh, free, project=project)
     if params.smooth.iterations:
         mesh = smooth_quality(mesh, free, params.smooth.iterations, project=project)
+    for _ in range(_WIDEN_ROUNDS if slide is not None else 0):
+        bad = mesh.quality() <= 0
+        if not bad.any():
+            break
+        # A cell folded onto a boundary facet whose vertices may not move (rim vertices, or
+        # ones that keep the target covered) stays folded: as a last resort every boundary
+        # vertex of its two-ring neighbourhood slides on its region of the target, rims
+        # included (a rim rounded there is better than an inverted cell).
+        ring = np.zeros(mesh.n_points, dtype=bool)
+        ring[mesh.tets[bad].ravel()] = True
+        for _ in range(2):
+            ring[mesh.tets[ring[mesh.tets].any(axis=1)].ravel()] = True
+        free |= (project.region >= 0) & ring
+        mesh = untangle(mesh, free, project=project)
+        if params.smooth.iterations:
+            mesh = smooth_quality(mesh, free, params.smooth.iterations, project=project)
+    return mesh
+
+
+def finish_events(
+    mesh,
+    target,
+    dist,
+    params,
+    clock,
+    outcome,
+    history,
+    extra=None,
+    facet_tags=None,
+    slide=None,
+    optimised=False,
+):
+    """The common end of every fit: :func:`optimise` (unless ``optimised``), tag the facets
+    (by the boundary map's regions if given, else by the nearest target face), measure;
+    yields the ``smooth`` and ``done`` events and returns the :class:`FitResult`."""
+    if not optimised:
+        mesh = optimise(mesh, params, slide)
+    bnd = BoundaryTopology.of(mesh)
     q = mean_ratio(mesh.points, mesh.tets)
-    history.append(_stage_row("smooth", len(history) + 1, mesh, q, bnd, fit_of))
+    history.append(
+        _stage_row("smooth", len(history) + 1, mesh, q, bnd, lambda x: dist.query(x).distance)
+    )
     clock.lap("smooth")
     yield Event(
         "smooth",
@@ -315,7 +378,6 @@ def finish_events(
         arrays={"points": mesh.points, "quality": q},
         meta={"mesh": "fine"},
     )
-
     result = _finish(mesh, q, target, dist, params, clock, outcome, history, facet_tags)
     result.report |= extra or {}
     yield done_event(result, "done")

@@ -33,6 +33,9 @@ class SolidMoments:
     volume: float
     centroid: np.ndarray
     covariance: np.ndarray
+    #: (3, 3, 3) ``int (x - c)^(x3) dV``, the third moment, which orients the principal axes
+    #: the same way for a rotated copy of the solid
+    third: np.ndarray | None = None
 
     @property
     def length_scale(self) -> float:
@@ -46,8 +49,17 @@ class SolidMoments:
         w, v = np.linalg.eigh(self.covariance)
         order = np.argsort(w)[::-1]
         w, v = w[order], v[:, order]
-        # Deterministic signs: the largest component of each axis is positive.
-        v = v * np.sign(v[np.argmax(np.abs(v), axis=0), np.arange(3)])
+        # Signs that follow the solid, not the coordinate frame: each axis points to the side
+        # the solid leans towards (positive third moment), so a rotated target gets rotated
+        # axes; only a symmetric direction falls back to the largest-component rule.
+        scale = np.sqrt(np.maximum(w, 1e-300)) ** 3 * abs(self.volume)
+        for i in range(3):
+            u = v[:, i]
+            m3 = 0.0 if self.third is None else np.einsum("ijk,i,j,k->", self.third, u, u, u)
+            if abs(m3) > 1e-6 * scale[i]:
+                v[:, i] *= np.sign(m3)
+            else:
+                v[:, i] *= np.sign(v[np.argmax(np.abs(v[:, i])), i])
         if np.linalg.det(v) < 0:
             v[:, 2] = -v[:, 2]
         return np.sqrt(5.0 * np.maximum(w, 0.0)), v
@@ -69,7 +81,12 @@ def solid_moments(surface: Surface) -> SolidMoments:
         m2 += np.einsum("k,ki,kj->ij", vol6, x, x)
     second = m2 / 120.0  # vol6/6 * 1/20
     cov = second / volume - np.outer(centroid, centroid)
-    return SolidMoments(float(volume), centroid + origin, cov)
+
+    corners = np.stack(
+        [np.broadcast_to(-centroid, a.shape), a - centroid, b - centroid, c - centroid], axis=1
+    )
+    third = _third_moment(vol6 / 6.0, corners)
+    return SolidMoments(float(volume), centroid + origin, cov, third)
 
 
 def mesh_moments(mesh: TetMesh) -> SolidMoments:
@@ -82,7 +99,22 @@ def mesh_moments(mesh: TetMesh) -> SolidMoments:
     d = x - centroid
     s = d.sum(axis=1)
     m2 = np.einsum("k,ki,kj->ij", vol, s, s) + np.einsum("k,kvi,kvj->ij", vol, d, d)
-    return SolidMoments(float(volume), centroid, m2 / 20.0 / volume)
+
+    return SolidMoments(float(volume), centroid, m2 / 20.0 / volume, _third_moment(vol, d))
+
+
+def _third_moment(vol: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """(3, 3, 3) ``sum int x (x) x (x) x dV`` over tetrahedra of volumes ``vol (m,)`` and
+    corners ``d (m, 4, 3)``: simplex monomial integration, ``int_T (u . x)^3 = V/20 h3``
+    with h3 the complete homogeneous cubic of the corners, ``(s1^3 + 3 s1 s2 + 2 s3) / 6``,
+    polarised into a tensor."""
+    s1 = d.sum(axis=1)
+    s2 = np.einsum("mvi,mvj->mij", d, d)
+    t = np.einsum("m,mi,mj,mk->ijk", vol, s1, s1, s1, optimize=True)
+    mixed = np.einsum("m,mi,mjk->ijk", vol, s1, s2, optimize=True)
+    t += mixed + mixed.transpose(1, 0, 2) + mixed.transpose(1, 2, 0)
+    t += 2.0 * np.einsum("m,mvi,mvj,mvk->ijk", vol, d, d, d, optimize=True)
+    return t / 120.0
 
 
 def placing_map(

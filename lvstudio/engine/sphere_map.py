@@ -30,6 +30,8 @@ from .surface import Surface, barycentric
 
 log = logging.getLogger(__name__)
 
+#: A spherical triangle whose orientation is below this fraction of the mean is flat.
+_FLAT = 1e-9
 #: Barycentric coordinates down to minus this count as inside a spherical triangle.
 _INSIDE = 1e-9
 #: Area equalisation stops once its energy is within this factor of the minimum (a few per
@@ -70,6 +72,13 @@ def adjacency(faces: np.ndarray, n: int) -> sp.csr_matrix:
     return (sp.diags(1.0 / np.maximum(np.asarray(A.sum(axis=1)).ravel(), 1)) @ A).tocsr()
 
 
+def _flipped(s: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(k,) triangles flipped or flattened on the sphere: a triangle's orientation down to
+    :data:`_FLAT` of the mean counts as flat, so round-off cannot decide whether it is kept."""
+    o = orientation(s, faces)
+    return o <= _FLAT * np.abs(o).mean()
+
+
 def untangle_on_sphere(
     s: np.ndarray, faces: np.ndarray, fixed: np.ndarray | None = None, max_rounds: int = 200
 ) -> tuple[np.ndarray, int]:
@@ -87,7 +96,7 @@ def untangle_on_sphere(
     grow = avg.astype(bool)
     keep = np.zeros(n, bool) if fixed is None else fixed
     region = np.zeros(n, bool)
-    flipped = orientation(s, faces) <= 0
+    flipped = _flipped(s, faces)
     for rnd in range(max_rounds):
         if not flipped.any():
             return s, 0
@@ -97,7 +106,7 @@ def untangle_on_sphere(
         move = region & ~keep
         for _ in range(5):
             s[move] = unit(avg[move] @ s)
-        flipped = orientation(s, faces) <= 0
+        flipped = _flipped(s, faces)
     log.warning("spherical embedding keeps %d flipped triangles", int(flipped.sum()))
     return s, int(flipped.sum())
 
