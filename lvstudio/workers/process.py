@@ -90,6 +90,7 @@ def start_worker(
     window: int = 2,
     shared_memory: bool = True,
     threads: int | None = None,
+    nice: int = 0,
 ) -> WorkerHandle:
     """Start a worker process running ``target(**kwargs)``.
 
@@ -104,8 +105,11 @@ def start_worker(
         ``False`` sends them inside the pickle.
     threads : BLAS/OpenMP threads of the worker (``OMP_NUM_THREADS`` etc.), ``None`` to inherit.
         Batches use 1: one process per core, and results that do not depend on the thread count.
+    nice : added to the worker's scheduling niceness; an interactive caller (the GUI) gives its
+        workers a lower priority so that the interface gets the CPU it needs when there are
+        fewer cores than busy processes.
     """
-    spare = spawn_worker(window=window, shared_memory=shared_memory, threads=threads)
+    spare = spawn_worker(window=window, shared_memory=shared_memory, threads=threads, nice=nice)
     return spare.run(target, kwargs)
 
 
@@ -115,6 +119,7 @@ def spawn_worker(
     window: int = 2,
     shared_memory: bool = True,
     threads: int | None = None,
+    nice: int = 0,
 ) -> Spare:
     """Start a worker process that imports ``preload`` and then waits for its run.
 
@@ -133,6 +138,7 @@ def spawn_worker(
         "shm": shared_memory,
         "token": shm.new_token(),
         "preload": tuple(preload),
+        "nice": int(nice),
     }
     proc = ctx.Process(
         target=worker_main, args=(child_conn, opts), name="lvstudio-worker", daemon=True
