@@ -1,8 +1,9 @@
 """The README's first screen: exactly two commands, and CI runs the second one verbatim."""
 
 import re
+from pathlib import Path
 
-from conftest import ROOT
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def first_screen_commands() -> list[str]:

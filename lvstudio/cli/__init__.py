@@ -16,7 +16,7 @@ from lvstudio import __version__
 from lvstudio.engine.errors import LVStudioError
 
 #: Subcommand modules, in the order ``--help`` lists them.
-SUBCOMMANDS = ["info", "extract"]
+SUBCOMMANDS = ["info", "extract", "fit", "series", "validate", "gui", "batch", "sweep"]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,162 @@
+"""The feature-aware boundary map on a phantom frame: fold-free, caps on caps, rims on rims."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from lvstudio.engine import templates
+from lvstudio.engine.boundary_map import BoundaryMap, map_boundary, template_sphere
+from lvstudio.engine.distance import SurfaceDistance
+from lvstudio.engine.flow import BoundaryTopology
+from lvstudio.engine.placement import apply_map, mesh_moments, placing_map
+from lvstudio.engine.sphere_map import orientation, untangle_on_sphere
+from lvstudio.engine.surface import WALL
+
+FOLD_REASON = (
+    "on the phantom frame, template facets next to the aortic rim and across the narrow wall "
+    "strip between the mitral and aortic orifices (where the caps meet the wall at ~90 deg) "
+    "face up to 120 deg away from the target's normal: 2-4 facets in map_boundary's output "
+    "at 3.8k (already in map_to_target's image, before relaxation; _cover adds 1-2), 6 at "
+    "27.6k with the placed proxy, 1-2 left in the final 3.8k mesh (its cells are valid: the "
+    "boundary pleats). At 3.8k five facets even have vertices on both rims (the strip is "
+    "narrower than an edge). Proposed fix (boundary_map.map_boundary, after _cover): repair "
+    "facets with n . n_target <= 0 by moving their non-rim vertices to the projected mean of "
+    "their neighbours on their region (untangle_on_sphere's scheme, on the target), and keep "
+    "a wall vertex between two rims' paths in _rim_path"
+)
+
+
+@dataclass
+class Mapped:
+    target: object
+    bnd: BoundaryTopology
+    bmap: BoundaryMap
+    edge: float  # mean boundary edge length of the mapped template
+
+
+def unit_normals(x: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    t = x[faces]
+    n = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
+    return n / np.linalg.norm(n, axis=1, keepdims=True)
+
+
+def distance_to_polyline(p: np.ndarray, loop: np.ndarray) -> np.ndarray:
+    """(q,) distance of points ``p (q, 3)`` to the closed polyline ``loop (m, 3)``."""
+    a, b = loop, np.roll(loop, -1, axis=0)
+    ab = b - a
+    t = np.einsum("qmd,md->qm", p[:, None] - a[None], ab) / np.einsum("md,md->m", ab, ab)
+    foot = a[None] + np.clip(t, 0, 1)[..., None] * ab[None]
+    return np.linalg.norm(p[:, None] - foot, axis=2).min(axis=1)
+
+
+def _placed_map(target, template: str) -> tuple[BoundaryTopology, BoundaryMap]:
+    """The template placed on the target's inertia ellipsoid, its boundary mapped through the
+    sphere with the placed boundary as the proxy (no flow)."""
+    name = templates.resolve_template(template, target.moments)
+    ref = templates.load_template(name)
+    A, b = placing_map(mesh_moments(ref), target.moments, "inertia")
+    placed = ref.with_points(apply_map(ref.points, A, b))
+    bnd = BoundaryTopology.of(placed)
+    u, flips = untangle_on_sphere(template_sphere(ref.points[bnd.vertices]), bnd.local)
+    assert flips == 0
+    return bnd, map_boundary(target, bnd, u, placed.points[bnd.vertices])
+
+
+@pytest.fixture(scope="module", params=["flowed", "placed"])
+def mapped(request, phantom_target, quick) -> Mapped:
+    """The phantom frame's boundary map with the two proxies the module documents: the
+    template's boundary after the GVF flow (what the pipeline used in ``phantom_fit``) and
+    the template's boundary as placed on the inertia ellipsoid."""
+    if request.param == "flowed":
+        recorded = request.getfixturevalue("phantom_fit")
+        assert recorded.boundary_map is not None
+        bnd, bmap = recorded.boundary_map
+    else:
+        bnd, bmap = _placed_map(phantom_target, quick["template"])
+    x = bmap.points[bnd.local]
+    edge = float(np.linalg.norm(x - np.roll(x, 1, axis=1), axis=2).mean())
+    return Mapped(phantom_target, bnd, bmap, edge)
+
+
+def test_template_sphere_is_a_valid_embedding(phantom_target, quick):
+    name = templates.resolve_template(quick["template"], phantom_target.moments)
+    ref = templates.load_template(name)
+    bnd = BoundaryTopology.of(ref)
+    u = template_sphere(ref.points[bnd.vertices])
+    np.testing.assert_allclose(np.linalg.norm(u, axis=1), 1.0)
+    assert (orientation(u, bnd.local) > 0).all()
+
+
+def test_mapped_boundary_lies_on_the_target(mapped):
+    d = SurfaceDistance(mapped.target.surface).query(mapped.bmap.points).distance
+    assert d.max() <= 1e-9 * mapped.target.length_scale
+    assert mapped.bmap.points.shape == (len(mapped.bnd.vertices), 3)
+    assert mapped.bmap.facet_tags.shape == (len(mapped.bnd.local),)
+
+
+@pytest.mark.xfail(strict=True, reason=FOLD_REASON)
+def test_no_facet_is_flipped_against_the_target(mapped):
+    surf = mapped.target.surface
+    x = mapped.bmap.points
+    n = unit_normals(x, mapped.bnd.local)
+    near = SurfaceDistance(surf).query(x[mapped.bnd.local].mean(axis=1)).face
+    assert (np.einsum("ij,ij->i", n, surf.face_normals[near]) > 0).all()
+
+
+def test_every_cap_facet_is_on_its_cap(mapped):
+    surf = mapped.target.surface
+    tags = mapped.bmap.facet_tags
+    caps = tags > WALL
+    assert set(np.unique(tags)) == set(mapped.target.markers)  # wall and both caps present
+    near = SurfaceDistance(surf).query(mapped.bmap.points[mapped.bnd.local[caps]].mean(axis=1))
+    np.testing.assert_array_equal(surf.face_tags[near.face], tags[caps])
+
+
+def test_rim_vertices_lie_on_the_cap_loops(mapped):
+    surf = mapped.target.surface
+    bmap = mapped.bmap
+    assert bmap.info["rim_vertices"] == int(bmap.rim.sum())
+    for cap in mapped.target.caps:
+        on_rim = bmap.rim & (bmap.region == cap.tag)
+        assert on_rim.sum() >= 3
+        d = distance_to_polyline(bmap.points[on_rim], surf.points[cap.loop])
+        assert d.max() <= 1e-6 * mapped.edge
+        # A rim vertex touches facets of its cap and of the wall.
+        touching = np.isin(mapped.bnd.local, np.flatnonzero(on_rim)).any(axis=1)
+        assert {WALL, cap.tag} <= set(np.unique(bmap.facet_tags[touching]))
+
+
+def _ridges(surf, n: int = 20):
+    """``(midpoints, n1, n2)`` of the ``n`` sharpest convex edges of ``surf``."""
+    f = surf.faces
+    key = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+    owner = np.tile(np.arange(len(f)), 3)
+    order = np.lexsort((key[:, 1], key[:, 0]))
+    same = (key[order][1:] == key[order][:-1]).all(axis=1)
+    edge = key[order][:-1][same]
+    f1, f2 = owner[order][:-1][same], owner[order][1:][same]
+    normals = surf.face_normals
+    mid = surf.points[edge].mean(axis=1)
+    convex = np.einsum("ij,ij->i", surf.triangles[f2].mean(axis=1) - mid, normals[f1]) < 0
+    cos = np.einsum("ij,ij->i", normals[f1], normals[f2])
+    pick = np.flatnonzero(convex)[np.argsort(cos[convex])[:n]]
+    return mid[pick], normals[f1[pick]], normals[f2[pick]]
+
+
+def test_sliding_projection_depends_only_on_the_closest_point(ct_fit):
+    bnd, bmap = ct_fit.boundary_map
+    res, target = ct_fit.result, ct_fit.target
+    L = target.length_scale
+    offset = 1e-3 * L
+    _, project = bmap.sliding(bnd.vertices, res.mesh.n_points, offset)
+    mid, n1, n2 = _ridges(target.surface)
+    t = np.linspace(0.05, 0.95, 11)[:, None]
+    for m, a, b in zip(mid, n1, n2, strict=True):
+        # Points around a ridge at the offset distance: all have the ridge point as closest.
+        d = (1 - t) * a + t * b
+        p = m + offset * d / np.linalg.norm(d, axis=1, keepdims=True)
+        q = project(p, np.full(len(p), bnd.vertices[0]))
+        assert np.linalg.norm(q - q[0], axis=1).max() <= 1e-9 * L
