@@ -40,6 +40,7 @@ def add_parser(sub) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from lvstudio.api import fit_file
+
     params = params_from_args(args)
     faces = args.faces
     with progress_bar(not args.quiet, desc=args.input.name) as on_event:
