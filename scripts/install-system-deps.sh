@@ -12,4 +12,4 @@ DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq --no-install-recomme
   libxcb-cursor0 libxcb-icccm4 libxcb-image0 libxcb-keysyms1 \
   libxcb-render-util0 libxcb-render0 libxcb-shape0 libxcb-util1 libxcb-xkb1 \
   libxrender1 libxext6 libsm6 libice6 libxi6 libxrandr2 libxcursor1 libxinerama1 \
-  libglu1-mesa >/dev/null
+  libglu1-mesa libxft2 libxfixes3 libgomp1 >/dev/null

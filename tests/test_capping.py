@@ -391,10 +391,8 @@ def test_real_lv_with_two_cut_orifices(assets):
     from lvstudio.engine.extract import extract_faces
     from lvstudio.engine.surface_io import read_surface
 
-    path = assets / "samples" / "wholeheart_ct.off"
-    if not path.exists():
-        pytest.skip("the CT sample model is not available")
-    lv = extract_faces(read_surface(path), "13036-19553").surface
+    heart = read_surface(assets / "samples" / "wholeheart_ct.off")
+    lv = extract_faces(heart, "13036-19553").surface
     x = lv.points - lv.points.mean(axis=0)
     axis = np.linalg.eigh(np.cov(x.T))[1][:, -1]
     s = (lv.triangles.mean(axis=1) - lv.points.mean(axis=0)) @ axis

@@ -15,18 +15,11 @@ from lvstudio.engine.surface import Surface
 from lvstudio.engine.surface_io import read_surface, write_surface
 from lvstudio.engine.topology import surface_report
 
-SHARED_CT = Path("/work/shared/data/wholeheart_ct.off")
-
 
 @pytest.fixture(scope="module")
 def ct(assets) -> Path:
     """The whole-heart CT model (seven closed parts; LV blood pool = faces 13036-19553)."""
-    path = assets / "samples" / "wholeheart_ct.off"
-    if not path.exists():
-        path = SHARED_CT
-    if not path.exists():
-        pytest.skip("the CT sample model is not available")
-    return path
+    return assets / "samples" / "wholeheart_ct.off"
 
 
 def open_tube(path: Path, m=40, rings=10) -> Path:

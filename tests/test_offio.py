@@ -27,7 +27,7 @@ from lvstudio.engine.offio import (
 )
 from lvstudio.engine.surface import Surface
 
-CT = Path(__file__).resolve().parents[2] / "shared" / "data" / "wholeheart_ct.off"
+CT = Path(__file__).resolve().parents[1] / "assets" / "samples" / "wholeheart_ct.off"
 
 # A tetrahedron: the baseline every accepted layout must reproduce.
 POINTS = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], dtype=np.float64)
@@ -379,7 +379,6 @@ def test_writing_never_overwrites_the_input(tmp_path):
 # --- the real CT model ---------------------------------------------------------------------
 
 
-@pytest.mark.skipif(not CT.exists(), reason="the shared CT model is not available")
 def test_the_ct_model_reads_with_its_header_counts_and_seven_closed_parts():
     header = re.search(rb"^(\d+) (\d+) (\d+)$", CT.read_bytes(), re.MULTILINE)
     n_points, n_faces = int(header[1]), int(header[2])

@@ -260,7 +260,8 @@ def test_vtu_marks_tets_with_tag_minus_one_and_dim(tmp_path, cube):
 
 
 def test_gmsh_itself_reads_the_named_physical_groups(tmp_path, cube):
-    gmsh = pytest.importorskip("gmsh")
+    import gmsh  # a test dependency: gmsh itself must read what FEniCS users feed it
+
     counts = {k: int(np.sum(cube.tags == k)) for k in range(4)}
     for version in ("4.1", "2.2"):
         path = tmp_path / f"lv{version}.msh"
