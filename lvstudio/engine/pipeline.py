@@ -231,7 +231,7 @@ def _default_events(target: Target, params: FitParams, given: TetMesh | None):
             xb,
             increments=params.snap.increments,
             p=params.flow.p,
-            model=_model(params),
+            model=interior_model(params),
         )
         mesh = fine.with_points(points)
         q = mean_ratio(mesh.points, mesh.tets)
@@ -480,7 +480,8 @@ def _adaptive_fields(target, dist, lo, hi, sigma, L, params, clock):
     return grid, U, info
 
 
-def _model(params: FitParams) -> str:
+def interior_model(params: FitParams) -> str:
+    """The interior model the extension uses: ``"elastic"`` or ``"harmonic"``."""
     return "elastic" if params.flow.interior == "elastic" else "harmonic"
 
 

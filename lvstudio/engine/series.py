@@ -31,7 +31,7 @@ from .events import Event
 from .extension import extend_in_increments
 from .flow import BoundaryTopology, FlowOutcome
 from .params import FitParams
-from .pipeline import FitResult, _Clock, finish_events
+from .pipeline import FitResult, _Clock, finish_events, interior_model
 from .surface import Surface, barycentric
 from .target import Target
 
@@ -157,6 +157,7 @@ def follow_events(reference: FitResult, anchors: Anchors, target: Target, params
         xb,
         increments=params.snap.increments,
         p=params.flow.p,
+        model=interior_model(params),
     )
     mesh = ref.with_points(points)
     clock.lap("snap")
