@@ -42,7 +42,7 @@ from .sphere_map import (
     unit,
     untangle_on_sphere,
 )
-from .surface import WALL, Surface, barycentric
+from .surface import WALL, Surface, barycentric, vertex_normals
 from .target import Target
 
 log = logging.getLogger(__name__)
@@ -130,20 +130,15 @@ class _Regions:
                 return res.closest
             tri = part.faces[res.face]
             bary = barycentric(res.closest, part.points[tri])
-            n = unit(np.einsum("qi,qid->qd", bary, self._vertex_normals(tag)[tri]))
+            n = unit(np.einsum("qi,qid->qd", bary, self._vertex_normals(int(tag))[tri]))
             return res.closest + offset * n
 
         return onto
 
     def _vertex_normals(self, tag: int) -> np.ndarray:
         if tag not in self._normals:
-            part = self._dist[int(tag)].surface
-            acc = np.zeros_like(part.points)
-            cross = part.face_cross
-            for k in range(3):
-                np.add.at(acc, part.faces[:, k], cross)
-            norm = np.linalg.norm(acc, axis=1, keepdims=True)
-            self._normals[tag] = np.divide(acc, norm, out=np.zeros_like(acc), where=norm > 0)
+            part = self._dist[tag].surface
+            self._normals[tag] = vertex_normals(part.points, part.faces)
         return self._normals[tag]
 
 

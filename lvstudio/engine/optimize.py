@@ -33,6 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
+from .surface import vertex_normals
 from .tetmesh import TetMesh, boundary_facets, signed_volumes, unique_edges, unique_rows
 from .tolerances import TOL
 
@@ -230,17 +231,6 @@ def _newton_direction(t: _Terms, star: _Star, delta: np.ndarray):
     return d, g
 
 
-def _vertex_normals(points: np.ndarray, facets: np.ndarray) -> np.ndarray:
-    """(n, 3) unit area-weighted normals at the vertices of ``facets`` (zero elsewhere)."""
-    x = points[facets]
-    fn = np.cross(x[:, 1] - x[:, 0], x[:, 2] - x[:, 0])
-    vn = np.zeros_like(points)
-    for i in range(3):
-        np.add.at(vn, facets[:, i], fn)
-    norm = np.linalg.norm(vn, axis=1, keepdims=True)
-    return np.divide(vn, norm, out=np.zeros_like(vn), where=norm > 0)
-
-
 @dataclass(frozen=True)
 class _Setting:
     """What every sweep of one optimisation shares."""
@@ -335,7 +325,7 @@ def _optimise(mesh, free, iterations, project, untangling: bool) -> TetMesh:
         near[tets[near[tets].any(axis=1)].ravel()] = True
         active &= near
     for it in range(iterations):
-        normals = _vertex_normals(points, facets) if cfg.slide.any() else None
+        normals = vertex_normals(points, facets) if cfg.slide.any() else None
         n_moved = 0
         for star in stars:
             sub = star.subset(active[star.vertices])
@@ -457,7 +447,7 @@ def relax_on_surface(
     if fixed is not None:
         movable &= ~np.asarray(fixed, dtype=bool)
     for _ in range(iterations):
-        normals = _vertex_normals(x, faces)
+        normals = vertex_normals(x, faces)
         centroid = (A @ x) / np.maximum(deg, 1)[:, None]
         d = step * (centroid - x)
         d -= np.einsum("ij,ij->i", d, normals)[:, None] * normals

@@ -12,6 +12,18 @@ from ._arrays import as_cells, as_per_cell, as_points
 WALL = 0
 
 
+def vertex_normals(points: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(n, 3) unit area-weighted normals at the vertices of the triangles ``faces (k, 3)``
+    (zero at vertices no triangle uses and where the normals cancel)."""
+    x = points[faces]
+    fn = np.cross(x[:, 1] - x[:, 0], x[:, 2] - x[:, 0])
+    vn = np.zeros_like(points, dtype=np.float64)
+    for i in range(3):
+        np.add.at(vn, faces[:, i], fn)
+    norm = np.linalg.norm(vn, axis=1, keepdims=True)
+    return np.divide(vn, norm, out=np.zeros_like(vn), where=norm > 0)
+
+
 @dataclass(frozen=True, eq=False)
 class Surface:
     """A triangle surface with optional per-face tags and labels.
