@@ -224,15 +224,7 @@ def _default_events(target: Target, params: FitParams, given: TetMesh | None):
             xb, offset = bnd.match_volume(xb, target.volume)
         # The interior is solved once more from the undeformed template with the final
         # boundary displacement: the quality the flow lost along the way need not stay.
-        points, ext_info = extend_in_increments(
-            fine.points,
-            fine.tets,
-            bnd.vertices,
-            xb,
-            increments=params.snap.increments,
-            p=params.flow.p,
-            model=interior_model(params),
-        )
+        points, ext_info = extend_snap(fine, bnd.vertices, xb, params)
         mesh = fine.with_points(points)
         q = mean_ratio(mesh.points, mesh.tets)
         history.append(_stage_row("snap", len(history) + 1, mesh, q, bnd, fit_of))
@@ -324,26 +316,25 @@ def optimise(mesh: TetMesh, params: FitParams, slide=None) -> TetMesh:
         near_poor[mesh.tets[q < _SLIDE_BELOW].ravel()] = True
         free |= slide[0] & near_poor
         project = slide[1]
-    if (q <= 0).any():
-        mesh = untangle(mesh, free, project=project)
-    if params.smooth.iterations:
-        mesh = smooth_quality(mesh, free, params.smooth.iterations, project=project)
-    for _ in range(_WIDEN_ROUNDS if slide is not None else 0):
-        bad = mesh.quality() <= 0
-        if not bad.any():
-            break
-        # A cell folded onto a boundary facet whose vertices may not move (rim vertices, or
-        # ones that keep the target covered) stays folded: as a last resort every boundary
-        # vertex of its two-ring neighbourhood slides on its region of the target, rims
-        # included (a rim rounded there is better than an inverted cell).
-        ring = np.zeros(mesh.n_points, dtype=bool)
-        ring[mesh.tets[bad].ravel()] = True
-        for _ in range(2):
-            ring[mesh.tets[ring[mesh.tets].any(axis=1)].ravel()] = True
-        free |= (project.region >= 0) & ring
-        mesh = untangle(mesh, free, project=project)
+    for widen in range(1 + (_WIDEN_ROUNDS if slide is not None else 0)):
+        bad = q <= 0
+        if widen:
+            if not bad.any():
+                break
+            # A cell folded onto a boundary facet whose vertices may not move (rim vertices,
+            # or ones that keep the target covered) stays folded: as a last resort every
+            # boundary vertex of its two-ring neighbourhood slides on its region of the
+            # target, rims included (a rim rounded there is better than an inverted cell).
+            ring = np.zeros(mesh.n_points, dtype=bool)
+            ring[mesh.tets[bad].ravel()] = True
+            for _ in range(2):
+                ring[mesh.tets[ring[mesh.tets].any(axis=1)].ravel()] = True
+            free |= ring
+        if bad.any():
+            mesh = untangle(mesh, free, project=project)
         if params.smooth.iterations:
             mesh = smooth_quality(mesh, free, params.smooth.iterations, project=project)
+        q = mean_ratio(mesh.points, mesh.tets)
     return mesh
 
 
@@ -480,9 +471,21 @@ def _adaptive_fields(target, dist, lo, hi, sigma, L, params, clock):
     return grid, U, info
 
 
-def interior_model(params: FitParams) -> str:
-    """The interior model the extension uses: ``"elastic"`` or ``"harmonic"``."""
-    return "elastic" if params.flow.interior == "elastic" else "harmonic"
+def extend_snap(
+    mesh: TetMesh, vertices: np.ndarray, xb: np.ndarray, params: FitParams
+) -> tuple[np.ndarray, dict]:
+    """``(points (n, 3), info)``: ``mesh`` with its boundary ``vertices`` moved to ``xb (nb, 3)``
+    and its interior carried along by the extension the parameters choose (in increments)."""
+    model = "elastic" if params.flow.interior == "elastic" else "harmonic"
+    return extend_in_increments(
+        mesh.points,
+        mesh.tets,
+        vertices,
+        xb,
+        increments=params.snap.increments,
+        p=params.flow.p,
+        model=model,
+    )
 
 
 def _stage_row(stage, step, mesh, q, bnd, fit_of) -> dict:

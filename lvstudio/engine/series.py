@@ -28,10 +28,9 @@ import scipy.sparse.linalg as spla
 from .distance import SurfaceDistance
 from .errors import InputError
 from .events import Event
-from .extension import extend_in_increments
 from .flow import BoundaryTopology, FlowOutcome
 from .params import FitParams
-from .pipeline import FitResult, _Clock, finish_events, interior_model
+from .pipeline import FitResult, _Clock, extend_snap, finish_events
 from .surface import Surface, barycentric
 from .target import Target
 
@@ -150,15 +149,7 @@ def follow_events(reference: FitResult, anchors: Anchors, target: Target, params
         bnd = BoundaryTopology.of(ref)
         if np.array_equal(bnd.vertices, anchors.vertices):
             xb, offset = bnd.match_volume(xb, target.volume)
-    points, info = extend_in_increments(
-        ref.points,
-        ref.tets,
-        anchors.vertices,
-        xb,
-        increments=params.snap.increments,
-        p=params.flow.p,
-        model=interior_model(params),
-    )
+    points, info = extend_snap(ref, anchors.vertices, xb, params)
     mesh = ref.with_points(points)
     clock.lap("snap")
     q = mesh.quality()
