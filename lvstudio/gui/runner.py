@@ -118,6 +118,8 @@ class Run:
             if self._spare is not None and self._spare.alive:
                 self._handle = self._spare.run(self.target, kwargs)
             else:
+                if self._spare is not None:  # died while it waited: reap it
+                    self._spare.close()
                 self._handle = start_worker(self.target, kwargs, nice=WORKER_NICE)
         except Exception as err:  # e.g. arguments that cannot be pickled
             self._queue.put(Message("error", text=f"cannot start the worker: {err}"))

@@ -568,14 +568,7 @@ class FieldView(View3D):
             self._fields = {}
             d.add("plane")
         if "target" in d and self._target is not None:
-            draw(
-                self.plotter,
-                self._target,
-                "target",
-                color=COLOURS["target"],
-                opacity=0.12,
-                culling="back",
-            )
+            draw_target(self.plotter, self._target, opacity=0.12)
         if "plane" in d:
             self._draw_plane()
         for key, mesh in (("target", self._target), ("template", self._template)):
@@ -719,14 +712,7 @@ class MeshView(View3D):
     def sync(self) -> None:
         d = self._dirty
         if "target" in d and self._target is not None:
-            draw(
-                self.plotter,
-                self._target,
-                "target",
-                color=COLOURS["target"],
-                opacity=0.15,
-                culling="back",
-            )
+            draw_target(self.plotter, self._target, opacity=0.15)
         if self.tets is not None:
             if "topology" in d or self.grid is None:
                 if self.cut_box.isChecked():
@@ -779,6 +765,11 @@ def draw(plotter, mesh, name: str, **kw):
     """Add (or replace) the actor ``name``: no render, no camera reset, not pickable."""
     kw.setdefault("pickable", False)
     return plotter.add_mesh(mesh, name=name, render=False, reset_camera=False, **kw)
+
+
+def draw_target(plotter, target, opacity: float):
+    """The capped target surface as the translucent, back-face-culled actor ``target``."""
+    draw(plotter, target, "target", color=COLOURS["target"], opacity=opacity, culling="back")
 
 
 def _bar_args(title: str, fmt: str = "%.2g") -> dict:

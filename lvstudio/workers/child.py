@@ -46,7 +46,7 @@ def _terminated(signum, frame):
 def worker_main(conn: Connection, opts: dict) -> None:
     """Entry point of the worker process: preload, wait for the run, run it."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    if opts.get("nice"):
+    if opts["nice"]:
         os.nice(opts["nice"])
     _keep_freed_memory()
     for name in opts["preload"]:
