@@ -96,6 +96,11 @@ class RenderQueue(QtCore.QObject):
             view.render_now()
             self._last[view] = time.perf_counter()
 
+    def stop(self) -> None:
+        """Drop what is pending and render nothing more (the window is closing)."""
+        self._pending.clear()
+        self._timer.stop()
+
     @property
     def idle(self) -> bool:
         return not self._pending
@@ -138,6 +143,7 @@ class View3D(QtWidgets.QFrame):
         layout.addWidget(self.plotter, 1)
         self._hint = None
         self._dirty: set[str] = set()
+        self._closed = False
         self.title = title
         shot = QtWidgets.QToolButton(self)
         shot.setIcon(self.style().standardIcon(QtWidgets.QStyle.StandardPixmap.SP_DialogSaveButton))
@@ -165,7 +171,8 @@ class View3D(QtWidgets.QFrame):
         self.request_render()
 
     def request_render(self) -> None:
-        self._queue.request(self)
+        if not self._closed:
+            self._queue.request(self)
 
     def _defer(self, *what: str) -> None:
         """Note what changed; :meth:`sync` applies it just before the next render."""
@@ -177,6 +184,8 @@ class View3D(QtWidgets.QFrame):
         self._dirty.clear()
 
     def render_now(self) -> None:
+        if self._closed:
+            return
         if self._dirty:
             self.sync()
         if self.plotter.isVisible():
@@ -194,6 +203,10 @@ class View3D(QtWidgets.QFrame):
             self.plotter.screenshot(str(tmp))
 
     def shutdown(self) -> None:
+        # A closed plotter has dropped its actors and scalar bars: a late update must not
+        # reach it (a queued recolour of the closed view raised in the next window's loop).
+        self._closed = True
+        self._dirty.clear()
         self.plotter.close()
 
 

@@ -1253,5 +1253,6 @@ class MainWindow(QtWidgets.QMainWindow):
             self.report_job.close()
         if self.batch is not None:
             self.batch.close()
+        self.queue.stop()
         for v in self.views:
             v.shutdown()

@@ -323,3 +323,21 @@ def test_presets_save_load_and_the_shipped_ones_are_listed(window, tmp_path):
     panel.load(tmp_path / "broken.toml")
     assert "edge.sigma" in window.last_error
     wait(0.1)
+
+
+def test_a_closed_window_ignores_updates_still_queued_for_its_views(window):
+    # A run's last message can recolour the mesh view just before the window closes; the
+    # closed plotter has dropped its scalar bars, so rendering it then raised in whatever
+    # event loop ran next (another window's, in CI).
+    points = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]])
+    tets = np.array([[0, 1, 2, 3]])
+    window.mesh.set_mesh(points, tets, np.ones(1))
+    window.mesh.set_fit_error(np.zeros(4))
+    settle(window)
+    assert window.mesh.colour == "fit error"
+    window.mesh.set_fit_error(np.full(4, 0.5))  # queued, not rendered yet
+    assert not window.queue.idle
+    window.shutdown()
+    window.mesh.set_fit_error(np.ones(4))  # a message that arrives after the close
+    wait(0.2)
+    assert window.queue.idle
