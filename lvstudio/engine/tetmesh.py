@@ -125,15 +125,6 @@ def _cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
     )
 
 
-# The unit-edge regular tetrahedron: J = E @ inv(W) maps it onto a cell with edge matrix E.
-_W = np.array(
-    [[1.0, 0.5, 0.5], [0.0, np.sqrt(3) / 2, np.sqrt(3) / 6], [0.0, 0.0, np.sqrt(2.0 / 3.0)]]
-)
-_W_INV = np.linalg.inv(_W)
-_M = _W_INV @ _W_INV.T  # ||E W^-1||_F^2 = sum_ij M_ij (e_i . e_j) for the edge columns e
-_DET_W_INV = float(np.linalg.det(_W_INV))
-
-
 def mean_ratio(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
     """Signed mean-ratio quality of every cell.
 
@@ -147,18 +138,28 @@ def mean_ratio(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
         ``mu`` for positively oriented cells; ``-mu`` for inverted ones and ``0`` for degenerate
         ones, so ``q <= 0`` counts the invalid cells.
     """
-    # det J = det E det W^-1 and ||J||_F^2 = tr(E M E^T) with M = W^-1 W^-T: no 3x3 inverse
-    # or determinant per cell, only the component-major products of signed_volumes.
-    X = points.T[:, tets]  # (3, m, 4)
-    a, b, c = (X[:, :, k] - X[:, :, 0] for k in (1, 2, 3))
-    det = (a * _cross(b, c)).sum(axis=0) * _DET_W_INV
-    cols = (a, b, c)
-    fro2 = sum(_M[i, j] * (cols[i] * cols[j]).sum(axis=0) for i in range(3) for j in range(3))
+    # With the unit equilateral reference, mu = 12 (3 V)^(2/3) / (sum of the squared edge
+    # lengths): no 3x3 products per cell. Every gather is one coordinate of one corner, so
+    # all the arithmetic runs on contiguous (m,) rows.
+    pt = np.ascontiguousarray(points.T)
+    x0, x1, x2, x3 = (pt[:, np.ascontiguousarray(tets[:, k])] for k in range(4))
+    a, b, c = x1 - x0, x2 - x0, x3 - x0
+    det = (  # 6 V
+        a[0] * (b[1] * c[2] - b[2] * c[1])
+        + a[1] * (b[2] * c[0] - b[0] * c[2])
+        + a[2] * (b[0] * c[1] - b[1] * c[0])
+    )
+    length2 = sum(_norm2(e) for e in (a, b, c, x2 - x1, x3 - x2, x1 - x3))
     with np.errstate(divide="ignore", invalid="ignore"):
-        mu = 3.0 * np.abs(det) ** (2.0 / 3.0) / fro2
-    mu = np.where(fro2 > 0, mu, 0.0)
+        mu = 12.0 * np.cbrt(0.5 * np.abs(det)) ** 2 / length2
+    mu = np.where(length2 > 0, mu, 0.0)
     scale = np.abs(det).mean() if len(det) else 0.0
     return np.where(det > TOL.inverted * scale, mu, np.where(det < 0, -mu, 0.0))
+
+
+def _norm2(u: np.ndarray) -> np.ndarray:
+    """Squared lengths of component-major ``(3, m)`` vectors."""
+    return u[0] * u[0] + u[1] * u[1] + u[2] * u[2]
 
 
 def dihedral_angles(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
