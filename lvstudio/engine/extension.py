@@ -145,19 +145,22 @@ def extend_in_increments(
     step = 1.0 / max(increments, 1)
     taken = 0
     while done < 1.0 - 1e-12:
-        h = min(step, 1.0 - done)
+        h0 = h = min(step, 1.0 - done)
+        # A fresh multigrid setup per increment: the weights change too much between
+        # increments for the last one's hierarchy to precondition well (measured: 10 ->
+        # 22 -> 62 CG iterations when reused, against ~10 with a 0.15 s setup).
+        d = ext.solve(x, start + (done + h) * total - x[fixed], reuse=False)
         for _ in range(max_subdivisions + 1):
-            d_fixed = start + (done + h) * total - x[fixed]
-            # A fresh multigrid setup per increment: the weights change too much between
-            # increments for the last one's hierarchy to precondition well (measured: 10 ->
-            # 22 -> 62 CG iterations when reused, against ~10 with a 0.15 s setup).
-            d = ext.solve(x, d_fixed, reuse=False)
-            trial = x + d
+            # With the weights of x fixed the extension is linear in the boundary motion, so
+            # half the increment is half the displacement: a split needs no second solve.
+            trial = x + (h / h0) * d
             if min_quality(trial, tets) > 0 or h <= step / 2**max_subdivisions:
                 break
             h *= 0.5
             split += 1
         x = trial
         done += h
+        # Exactly on the path (the end exactly at the target), not up to round-off.
+        x[fixed] = target_fixed if done >= 1.0 - 1e-12 else start + done * total
         taken += 1
     return x, {"increments": taken, "split": split}
