@@ -201,3 +201,22 @@ def test_relax_on_surface_never_folds_a_good_surface(ball):
         out = relax_on_surface(out, faces, onto_sphere, iterations=1, step=1.0)
         assert outward(out, faces).all()
     assert min_angle(out, faces) >= 0.9 * min_angle(ball.points, faces)
+
+
+def test_a_high_power_raises_the_minimum_where_the_sum_has_settled(rough):
+    # The sum of 1/mu settles where a vertex's one poor cell is outweighed by its good ones
+    # (20 sweeps end where 4 did); (1/mu)^8 on the worst cells' vertices weighs that cell
+    # most and lifts the minimum further, without lowering it on the way.
+    free = interior(rough)
+    settled = smooth_quality(rough, free, iterations=4)
+    assert smooth_quality(rough, free, iterations=20).quality().min() == settled.quality().min()
+    m, lows = settled, [settled.quality().min()]
+    for _ in range(5):
+        q = m.quality()
+        worst = np.zeros(m.n_points, dtype=bool)
+        worst[m.tets[q < q.min() + 0.1].ravel()] = True
+        m = smooth_quality(m, worst & free, iterations=4, power=8.0)
+        lows.append(m.quality().min())
+    assert np.all(np.diff(lows) >= 0)
+    assert lows[-1] > lows[0] + 0.02
+    assert m.quality().mean() == pytest.approx(settled.quality().mean(), abs=1e-3)

@@ -196,10 +196,11 @@ def _energy(V6: np.ndarray, L: np.ndarray, delta: np.ndarray):
     return L * G, G, h, dh, d2h
 
 
-def _newton_direction(t: _Terms, star: _Star, delta: np.ndarray):
-    """(k, 3) modified-Newton direction and (k, 3) gradient of every vertex's energy."""
+def _newton_direction(t: _Terms, star: _Star, delta: np.ndarray, power: float = 1.0):
+    """(k, 3) modified-Newton direction and (k, 3) gradient of every vertex's energy, the sum
+    over its cells of the per-cell energy ``e`` to the ``power``."""
     V6, L = t.alpha, t.K
-    _, G, h, dh, d2h = _energy(V6, L, delta[star.owner])
+    e, G, h, dh, d2h = _energy(V6, L, delta[star.owner])
     gL, gV = -2.0 * t.s, -t.N
     # Inverted cells without regularisation give inf/nan here; their vertices are reset below.
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -211,10 +212,17 @@ def _newton_direction(t: _Terms, star: _Star, delta: np.ndarray):
         # Hessian 6G I + B (gL gV' + gV gL') + C gV gV' = 6G I + M gV' + gV M',
         # with M = B gL + C/2 gV.
         M = B[:, None] * gL + (0.5 * C)[:, None] * gV
-        MV = np.add.reduceat(M[:, :, None] * gV[:, None, :], star.starts, axis=0)
+        # e^p: gradient p e^(p-1) grad, Hessian p e^(p-1) H_e + p (p-1) e^(p-2) grad grad'.
+        w1 = power * e ** (power - 1.0) if power != 1.0 else np.ones_like(e)
+        MV = np.add.reduceat((w1[:, None] * M)[:, :, None] * gV[:, None, :], star.starts, axis=0)
         H = MV + MV.transpose(0, 2, 1)
-        H += np.add.reduceat(6.0 * G, star.starts)[:, None, None] * np.eye(3)
-        g = np.add.reduceat(grad, star.starts, axis=0)
+        H += np.add.reduceat(6.0 * G * w1, star.starts)[:, None, None] * np.eye(3)
+        if power != 1.0:
+            w2 = power * (power - 1.0) * e ** (power - 2.0)
+            H += np.add.reduceat(
+                (w2[:, None] * grad)[:, :, None] * grad[:, None, :], star.starts, axis=0
+            )
+        g = np.add.reduceat(w1[:, None] * grad, star.starts, axis=0)
     # A vertex of an inverted cell has no finite energy without regularisation: it stays put.
     bad = ~(np.isfinite(g).all(axis=1) & np.isfinite(H).all(axis=(1, 2)))
     g[bad], H[bad] = 0.0, np.eye(3)
@@ -239,6 +247,7 @@ class _Setting:
     eps: float | None  # Escobar's epsilon (untangling), or None (smoothing)
     slide: np.ndarray  # (n,) bool, free boundary vertices that slide on the target
     project: Projector | None
+    power: float = 1.0  # the energy is the sum of (1/mu)^power
 
 
 def _sweep(points: np.ndarray, star: _Star, normals, cfg: _Setting) -> np.ndarray:
@@ -249,7 +258,7 @@ def _sweep(points: np.ndarray, star: _Star, normals, cfg: _Setting) -> np.ndarra
     if cfg.eps is not None:
         v = np.minimum.reduceat(t.alpha, star.starts)
         delta = np.where(v < cfg.eps, np.sqrt(cfg.eps * np.maximum(cfg.eps - v, 0.0)), 0.0)
-    d, g = _newton_direction(t, star, delta)
+    d, g = _newton_direction(t, star, delta, cfg.power)
     # A step never spans more than about one incident edge.
     reach = np.sqrt(np.add.reduceat(t.K, star.starts) / np.bincount(star.owner) / 6.0)
     norm = np.linalg.norm(d, axis=1)
@@ -258,7 +267,7 @@ def _sweep(points: np.ndarray, star: _Star, normals, cfg: _Setting) -> np.ndarra
     if sl.any():
         nv = normals[star.vertices[sl]]
         d[sl] -= np.einsum("ki,ki->k", d[sl], nv)[:, None] * nv
-    f0, q0, v0 = _local(t, None, star.owner, delta, k)
+    f0, q0, v0 = _local(t, None, star.owner, delta, k, cfg.power)
     tangled = v0 <= cfg.vol_floor
     # Vertices whose best predicted gain is negligible are at their local optimum.
     pending = -np.einsum("ki,ki->k", g, d) > TOL.optimize_rtol * f0
@@ -278,7 +287,7 @@ def _sweep(points: np.ndarray, star: _Star, normals, cfg: _Setting) -> np.ndarra
         slot[idx] = np.arange(len(idx))
         sub = slot[star.owner[rows]]
         sub_t = t if len(idx) == k else t.take(rows)
-        f, q, v = _local(sub_t, y[sub], sub, delta[idx], len(idx))
+        f, q, v = _local(sub_t, y[sub], sub, delta[idx], len(idx), cfg.power)
         ok = (f < f0[idx]) & (tangled[idx] | ((v > cfg.vol_floor) & (q >= q0[idx])))
         points[star.vertices[idx[ok]]] = x0[idx[ok]] + y[ok]
         pending[idx[ok]] = False
@@ -286,22 +295,25 @@ def _sweep(points: np.ndarray, star: _Star, normals, cfg: _Setting) -> np.ndarra
     return moved
 
 
-def _local(t: _Terms, y: np.ndarray | None, owner: np.ndarray, delta: np.ndarray, k: int):
+def _local(
+    t: _Terms, y: np.ndarray | None, owner: np.ndarray, delta: np.ndarray, k: int, power=1.0
+):
     """Per vertex: energy, minimum mean ratio and minimum ``6V`` of its cells at offsets ``y``
     (``None``: at the current positions)."""
     V6, L = (t.alpha, t.K) if y is None else (t.volume6(y), t.length2(y))
-    f = _energy(V6, L, delta[owner])[0]
+    e = _energy(V6, L, delta[owner])[0]
     if delta.any():
         with np.errstate(invalid="ignore"):
             q = np.where(V6 > 0, 12.0 * np.cbrt(0.5 * V6) ** 2 / L, -1.0)
     else:
-        q = np.where(V6 > 0, 1.0 / f, -1.0)  # unregularised, the energy is 1/mu
+        q = np.where(V6 > 0, 1.0 / e, -1.0)  # unregularised, the energy is 1/mu
+    f = e if power == 1.0 else e**power
     starts = np.flatnonzero(np.r_[True, owner[1:] != owner[:-1]])
     energy = np.bincount(owner, f, minlength=k)
     return energy, np.minimum.reduceat(q, starts), np.minimum.reduceat(V6, starts)
 
 
-def _optimise(mesh, free, iterations, project, untangling: bool) -> TetMesh:
+def _optimise(mesh, free, iterations, project, untangling: bool, power=1.0) -> TetMesh:
     tets = mesh.tets
     free = _free_mask(mesh, free)
     facets = boundary_facets(tets) if project is not None else np.zeros((0, 3), dtype=np.int64)
@@ -313,6 +325,7 @@ def _optimise(mesh, free, iterations, project, untangling: bool) -> TetMesh:
         eps=TOL.untangle_epsilon * scale if untangling else None,
         slide=free & on_boundary,
         project=project,
+        power=power,
     )
     points = mesh.points.copy()
     stars = _stars_cached(tets, free)
@@ -366,6 +379,7 @@ def smooth_quality(
     free: np.ndarray | None = None,
     iterations: int = 5,
     project: Projector | None = None,
+    power: float = 1.0,
 ) -> TetMesh:
     """Raise the mean-ratio quality of the cells by moving the free vertices.
 
@@ -377,13 +391,15 @@ def smooth_quality(
     project : optional ``(q, 3) -> (q, 3)`` map onto the target surface. Free boundary vertices
         then move in their tangent plane and are projected back, so they slide on the surface;
         without it, free boundary vertices move like interior ones.
+    power : each vertex lowers the sum over its cells of ``(1/mu)^power``; a large power
+        (8, say) weighs its worst cell most, which raises the minimum rather than the mean.
 
     Returns
     -------
     The mesh at the new vertex positions. No cell is inverted by the optimisation and the
     minimum quality of every moved vertex's cells (hence the global minimum) never decreases.
     """
-    result = _optimise(mesh, free, iterations, project, untangling=False)
+    result = _optimise(mesh, free, iterations, project, untangling=False, power=power)
     if log.isEnabledFor(logging.INFO):
         log.info("smooth_quality: %s -> %s", _summary(mesh), _summary(result))
     return result

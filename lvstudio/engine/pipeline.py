@@ -62,6 +62,13 @@ log = logging.getLogger(__name__)
 _SLIDE_BELOW = 0.35
 #: Rounds of widening the sliding boundary around cells the optimisation left inverted.
 _WIDEN_ROUNDS = 3
+#: The last optimisation pass works on the vertices of cells below this quality ...
+_WORST_BELOW = 0.3
+#: ... with the energy sum (1/mu)^p at this power (the worst cell of each vertex weighs most),
+_WORST_POWER = 8.0
+#: ... for at most this many rounds, and stops when a round raises the minimum by less.
+_WORST_ROUNDS = 8
+_WORST_GAIN = 1e-3
 
 
 @dataclass
@@ -335,6 +342,24 @@ def optimise(mesh: TetMesh, params: FitParams, slide=None) -> TetMesh:
         if params.smooth.iterations:
             mesh = smooth_quality(mesh, free, params.smooth.iterations, project=project)
         q = mean_ratio(mesh.points, mesh.tets)
+    if params.smooth.iterations and (q > 0).all():
+        mesh = _raise_minimum(mesh, q, free, project, params.smooth.iterations)
+    return mesh
+
+
+def _raise_minimum(mesh: TetMesh, q: np.ndarray, free: np.ndarray, project, iterations: int):
+    """Optimise the vertices of the worst cells for their worst cell, round by round, until
+    the minimum quality stops rising. The sum of ``1/mu`` that :func:`smooth_quality` lowers
+    settles where a vertex's one poor cell is outweighed by its many good ones."""
+    for _ in range(_WORST_ROUNDS):
+        near = np.zeros(mesh.n_points, dtype=bool)
+        near[mesh.tets[q < _WORST_BELOW].ravel()] = True
+        if not (near & free).any():
+            break
+        mesh = smooth_quality(mesh, near & free, iterations, project=project, power=_WORST_POWER)
+        before, q = q.min(), mean_ratio(mesh.points, mesh.tets)
+        if q.min() < before + _WORST_GAIN:
+            break
     return mesh
 
 
