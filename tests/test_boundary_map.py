@@ -8,7 +8,12 @@ import numpy as np
 import pytest
 
 from lvstudio.engine import templates
-from lvstudio.engine.boundary_map import BoundaryMap, map_boundary, template_sphere
+from lvstudio.engine.boundary_map import (
+    BoundaryMap,
+    map_boundary,
+    sliding_by_tags,
+    template_sphere,
+)
 from lvstudio.engine.distance import SurfaceDistance
 from lvstudio.engine.flow import BoundaryTopology
 from lvstudio.engine.placement import apply_map, mesh_moments, placing_map
@@ -20,8 +25,8 @@ FOLD_REASON = (
     "strip between the mitral and aortic orifices (where the caps meet the wall at ~90 deg) "
     "face up to 120 deg away from the target's normal: 2-4 facets in map_boundary's output "
     "at 3.8k (already in map_to_target's image, before relaxation; _cover adds 1-2), 6 at "
-    "27.6k with the placed proxy, 1-2 left in the final 3.8k mesh (its cells are valid: the "
-    "boundary pleats). At 3.8k five facets even have vertices on both rims (the strip is "
+    "27.6k with the placed proxy (the final optimisation, its rim vertices sliding along the "
+    "rims, unfolds them: test_pipeline checks the final meshes). At 3.8k five facets even have vertices on both rims (the strip is "
     "narrower than an edge). Proposed fix (boundary_map.map_boundary, after _cover): repair "
     "facets with n . n_target <= 0 by moving their non-rim vertices to the projected mean of "
     "their neighbours on their region (untangle_on_sphere's scheme, on the target), and keep "
@@ -160,3 +165,35 @@ def test_sliding_projection_depends_only_on_the_closest_point(ct_fit):
         p = m + offset * d / np.linalg.norm(d, axis=1, keepdims=True)
         q = project(p, np.full(len(p), bnd.vertices[0]))
         assert np.linalg.norm(q - q[0], axis=1).max() <= 1e-9 * L
+
+
+def test_sliding_rim_vertices_go_to_the_closest_point_of_their_rim(mapped):
+    bnd, bmap = mapped.bnd, mapped.bmap
+    slide, project = bmap.sliding(bnd.vertices, int(bnd.vertices.max()) + 1)
+    rim = bnd.vertices[bmap.rim]
+    assert slide[rim].all()  # rims slide (along the rim), pinned or not
+    off = bmap.points[bmap.rim]
+    off = off + np.random.default_rng(3).normal(scale=0.3 * mapped.edge, size=off.shape)
+    out = project(off, rim)
+    surf = mapped.target.surface
+    for cap in mapped.target.caps:
+        mine = bmap.region[bmap.rim] == cap.tag
+        loop = surf.points[cap.loop]
+        assert distance_to_polyline(out[mine], loop).max() <= 1e-12 * mapped.edge
+        np.testing.assert_allclose(
+            np.linalg.norm(out[mine] - off[mine], axis=1),
+            distance_to_polyline(off[mine], loop),
+            rtol=1e-9,
+        )
+
+
+def test_tags_alone_give_the_maps_regions_and_rims(phantom_fit):
+    # A followed series frame knows only the reference's facet tags.
+    res, (bnd, bmap) = phantom_fit.result, phantom_fit.boundary_map
+    slide, project = sliding_by_tags(
+        phantom_fit.target, res.mesh.points, res.facets, res.facet_tags
+    )
+    np.testing.assert_array_equal(project.rim[bnd.vertices], bmap.rim)
+    np.testing.assert_array_equal(project.region[bnd.vertices], bmap.region)
+    inside = np.setdiff1d(np.arange(res.mesh.n_points), bnd.vertices)
+    assert not slide[inside].any() and (project.region[inside] == -1).all()

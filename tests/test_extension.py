@@ -129,3 +129,15 @@ def test_increments_reach_an_affine_target_exactly(jittered):
     assert info == {"increments": 3, "split": 0}
     expected = x @ (1.3 * ROT).T + SHIFT
     assert np.abs(moved - expected).max() <= 3 * ACCURACY * np.abs(expected - x).max()
+
+
+@pytest.mark.parametrize("model", ["harmonic", "elastic"])
+def test_the_extension_is_linear_in_the_boundary_motion(jittered, model):
+    # What lets a split increment scale its displacement instead of solving again.
+    mesh, bv = jittered
+    x = mesh.points
+    d = dimple(x[bv], 0.3) - x[bv]
+    ext = Extension(mesh.tets, bv, p=2.0, model=model)
+    full = ext.solve(x, d, reuse=False)
+    part = ext.solve(x, 0.375 * d, reuse=False)
+    assert np.abs(part - 0.375 * full).max() <= ACCURACY * np.abs(d).max()

@@ -10,7 +10,6 @@ import meshio
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
-from test_boundary_map import FOLD_REASON
 
 from lvstudio.api import fit
 from lvstudio.engine.distance import SurfaceDistance
@@ -92,11 +91,11 @@ def test_facets_are_the_outward_boundary(request, name):
     assert enclosed == pytest.approx(res.mesh.volume, rel=1e-10)
 
 
-FOLD_XFAIL = pytest.mark.xfail(strict=True, reason=FOLD_REASON)
-
-
-@pytest.mark.parametrize("name", ["ct_fit", pytest.param("phantom_fit", marks=FOLD_XFAIL)])
+@pytest.mark.parametrize("name", FITS)
 def test_no_boundary_facet_is_folded_against_the_target(request, name):
+    # The boundary map's own output still has such facets on the phantom (see FOLD_REASON in
+    # test_boundary_map); letting rim vertices slide along their rims lets the final
+    # optimisation unfold them.
     rec = request.getfixturevalue(name)
     res, surf = rec.result, rec.target.surface
     near = SurfaceDistance(surf).query(res.mesh.points[res.facets].mean(axis=1)).face
@@ -227,22 +226,12 @@ def test_rotated_target_gives_the_same_fit_quality(rotated):
         assert lo >= 0.6 * hi, key
 
 
-WORST_XFAIL = pytest.mark.xfail(
-    strict=True,
-    reason="the worst cell of a 3.8k fit depends on the target's orientation: min mean-ratio "
-    "0.064 for the phantom frame, 0.043 for it rotated (and 0.24 vs 0.10 for the CT LV once "
-    "the equivariance fixes of test_placement/test_sphere_map/test_boundary_map are in, so "
-    "those alone do not cure it); the axis-aligned background grid and the rim-adjacent "
-    "sliding decide it. No one-line fix: the final quality optimisation should target the "
-    "worst cells until the minimum stops rising (smooth.iterations passes stop too early)",
-)
-
-
-@pytest.mark.parametrize(
-    "rotated", ["ct_fit", pytest.param("phantom_fit", marks=WORST_XFAIL)], indirect=True
-)
+@pytest.mark.parametrize("rotated", ["ct_fit", "phantom_fit"], indirect=True)
 def test_rotated_target_gives_the_same_worst_cell(rotated):
     rec, moved, _ = rotated
+    # The worst cell sits next to a rim whatever the orientation; the last optimisation pass
+    # works on the worst cells until their minimum stops rising (it stopped at 0.064 vs 0.043
+    # for the phantom frame and its rotated copy before it did).
     lo, hi = sorted([rec.result.report["quality"]["min"], moved.report["quality"]["min"]])
     assert lo >= 0.75 * hi
 

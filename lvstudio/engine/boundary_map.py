@@ -79,14 +79,49 @@ class BoundaryMap:
     pinned: np.ndarray | None = None
 
     def sliding(self, boundary_vertices: np.ndarray, n_points: int, offset: float = 0.0):
-        """``(slide (n_points,) bool, projector)``: the boundary vertices that may slide on
-        their region during quality optimisation (all but the rim vertices), and the
-        projector that keeps them there (and ``offset`` off it)."""
+        """``(slide (n_points,) bool, projector)``: the boundary vertices that may slide
+        during quality optimisation -- rim vertices along their rim curve, the others (but
+        the pinned ones) on their region -- and the projector that keeps them there (and
+        ``offset`` off the target)."""
         region = np.full(n_points, -1, np.int32)
         region[boundary_vertices] = self.region
+        rim = np.zeros(n_points, bool)
+        rim[boundary_vertices[self.rim]] = True
         slide = np.zeros(n_points, bool)
-        slide[boundary_vertices[~self.rim & ~self.pinned]] = True
-        return slide, RegionProjector(self.parts, region, offset)
+        slide[boundary_vertices[self.rim | ~self.pinned]] = True
+        return slide, RegionProjector(self.parts, region, offset, rim)
+
+
+def sliding_by_tags(
+    target: Target,
+    points: np.ndarray,
+    facets: np.ndarray,
+    facet_tags: np.ndarray,
+    offset: float = 0.0,
+    dist: SurfaceDistance | None = None,
+):
+    """:meth:`BoundaryMap.sliding` for a mesh whose facets are tagged already (a series frame
+    that follows a reference fit): a vertex's region is its facets' tag, a vertex whose facets
+    carry two tags is a rim vertex of the cap's (the larger) tag; ``points (n, 3)``."""
+    n = len(points)
+    hi = np.full(n, -1, np.int32)
+    lo = np.full(n, np.iinfo(np.int32).max, np.int32)
+    t = np.repeat(facet_tags.astype(np.int32), 3)
+    np.maximum.at(hi, facets.ravel(), t)
+    np.minimum.at(lo, facets.ravel(), t)
+    on = hi >= 0
+    rim = on & (lo != hi)
+    parts = _Regions(target, dist)
+    pinned = np.zeros(n, bool)
+    pinned[on] = _pinned(target, parts, points[on])
+    slide = on & (rim | ~pinned)
+    return slide, RegionProjector(parts, hi, offset, rim)
+
+
+def _pinned(target: Target, parts: _Regions, x: np.ndarray) -> np.ndarray:
+    """(q,) bool: points ``x (q, 3)`` whose closest target face is bent more than
+    :data:`_PIN_BEND` against a neighbour (a groove or ridge they were placed to cover)."""
+    return face_bend(target.surface)[parts.whole.query(x).face] > _PIN_BEND
 
 
 def template_sphere(points: np.ndarray) -> np.ndarray:
@@ -135,6 +170,23 @@ class _Regions:
 
         return onto
 
+    def project_rim(self, tag: int):
+        """Closest points on the rim curve of cap ``tag`` (the closed polyline of its loop)."""
+        cap = next(c for c in self.target.caps if c.tag == tag)
+        a = self.target.surface.points[cap.loop]
+        ab = np.roll(a, -1, axis=0) - a
+        ab2 = np.maximum(np.einsum("ij,ij->i", ab, ab), np.finfo(float).tiny)
+
+        def onto(p: np.ndarray) -> np.ndarray:
+            # (q, m) segment parameters: a rim has a few hundred segments, and only the rim
+            # vertices of poor cells slide, so all pairs are cheap.
+            t = np.clip(np.einsum("qmi,mi->qm", p[:, None] - a, ab) / ab2, 0.0, 1.0)
+            c = a + t[..., None] * ab
+            best = np.argmin(((c - p[:, None]) ** 2).sum(axis=2), axis=1)
+            return c[np.arange(len(p)), best]
+
+        return onto
+
     def _vertex_normals(self, tag: int) -> np.ndarray:
         if tag not in self._normals:
             part = self._dist[tag].surface
@@ -144,21 +196,35 @@ class _Regions:
 
 class RegionProjector:
     """Projects each boundary vertex onto its own region of the target (``by_vertex``), for
-    the optimiser's sliding boundary vertices; ``offset`` keeps the volume-matching offset."""
+    the optimiser's sliding boundary vertices; ``offset`` keeps the volume-matching offset.
+    Vertices marked ``rim`` go onto their cap's rim curve instead, so that they slide along
+    it and every facet stays on its own part."""
 
     by_vertex = True
 
-    def __init__(self, parts: _Regions, region: np.ndarray, offset: float = 0.0):
+    def __init__(
+        self,
+        parts: _Regions,
+        region: np.ndarray,
+        offset: float = 0.0,
+        rim: np.ndarray | None = None,
+    ):
         self.parts = parts
         self.region = region  # (n_mesh,) target tag of every boundary vertex, -1 inside
+        self.rim = np.zeros(len(region), bool) if rim is None else rim  # (n_mesh,) bool
         self._onto = {int(k): parts.project(k, offset) for k in parts.tags}
+        self._along = {int(c.tag): parts.project_rim(c.tag) for c in parts.target.caps}
 
     def __call__(self, points: np.ndarray, vertices: np.ndarray) -> np.ndarray:
         out = np.array(points, dtype=np.float64)
         tags = self.region[vertices]
+        rim = self.rim[vertices]
         for k in np.unique(tags):
-            sel = tags == k
+            sel = (tags == k) & ~rim
             out[sel] = self._onto[int(k)](points[sel])
+            sel = (tags == k) & rim
+            if sel.any():
+                out[sel] = self._along[int(k)](points[sel])
         return out
 
 
@@ -220,8 +286,7 @@ def map_boundary(
     x, info["coverage"] = _cover(x, bnd.local, region, rim, target, parts, cover)
     info["rim_vertices"] = int(rim.sum())
     info["regions"] = {int(k): int((facet_region == k).sum()) for k in np.unique(facet_region)}
-    bend = face_bend(surf)
-    pinned = bend[parts.whole.query(x).face] > _PIN_BEND
+    pinned = _pinned(target, parts, x)
     if apex is not None:
         pinned[apex[0]] = True
         info["apex"] = surf.points[apex[1]].tolist()

@@ -25,6 +25,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from .boundary_map import sliding_by_tags
 from .distance import SurfaceDistance
 from .errors import InputError
 from .events import Event
@@ -151,6 +152,9 @@ def follow_events(reference: FitResult, anchors: Anchors, target: Target, params
             xb, offset = bnd.match_volume(xb, target.volume)
     points, info = extend_snap(ref, anchors.vertices, xb, params)
     mesh = ref.with_points(points)
+    # The boundary vertices of poor cells slide on their part of the frame's target (rim
+    # vertices along their rim), as in the reference's own fit.
+    slide = sliding_by_tags(target, points, reference.facets, reference.facet_tags, offset, dist)
     clock.lap("snap")
     q = mesh.quality()
     yield Event(
@@ -170,6 +174,7 @@ def follow_events(reference: FitResult, anchors: Anchors, target: Target, params
         outcome,
         [],
         {"follow": {"method": "correspondence", "volume_offset": offset, **info}},
+        slide=slide,
     )
     # Same connectivity, same tags: the facets are the reference's by construction.
     result.facet_tags = reference.facet_tags
