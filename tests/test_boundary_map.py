@@ -26,8 +26,9 @@ FOLD_REASON = (
     "face up to 120 deg away from the target's normal: 2-4 facets in map_boundary's output "
     "at 3.8k (already in map_to_target's image, before relaxation; _cover adds 1-2), 6 at "
     "27.6k with the placed proxy (the final optimisation, its rim vertices sliding along the "
-    "rims, unfolds them: test_pipeline checks the final meshes). At 3.8k five facets even have vertices on both rims (the strip is "
-    "narrower than an edge). Proposed fix (boundary_map.map_boundary, after _cover): repair "
+    "rims, unfolds them: test_pipeline checks the final meshes). At 3.8k five facets even "
+    "have vertices on both rims (the strip is narrower than an edge). Proposed fix "
+    "(boundary_map.map_boundary, after _cover): repair "
     "facets with n . n_target <= 0 by moving their non-rim vertices to the projected mean of "
     "their neighbours on their region (untangle_on_sphere's scheme, on the target), and keep "
     "a wall vertex between two rims' paths in _rim_path"
@@ -196,4 +197,5 @@ def test_tags_alone_give_the_maps_regions_and_rims(phantom_fit):
     np.testing.assert_array_equal(project.rim[bnd.vertices], bmap.rim)
     np.testing.assert_array_equal(project.region[bnd.vertices], bmap.region)
     inside = np.setdiff1d(np.arange(res.mesh.n_points), bnd.vertices)
-    assert not slide[inside].any() and (project.region[inside] == -1).all()
+    assert not slide[inside].any()
+    assert (project.region[inside] == -1).all()
