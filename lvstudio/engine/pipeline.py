@@ -330,8 +330,8 @@ def optimise(mesh: TetMesh, params: FitParams, slide=None) -> TetMesh:
                 break
             # A cell folded onto a boundary facet whose vertices may not move (rim vertices,
             # or ones that keep the target covered) stays folded: as a last resort every
-            # boundary vertex of its two-ring neighbourhood slides on its region of the
-            # target, rims included (a rim rounded there is better than an inverted cell).
+            # boundary vertex of its two-ring neighbourhood slides on the target, pinned
+            # ones and rim vertices (along their rim) included.
             ring = np.zeros(mesh.n_points, dtype=bool)
             ring[mesh.tets[bad].ravel()] = True
             for _ in range(2):
