@@ -166,6 +166,26 @@ def test_oversized_triangles_are_split_and_stay_exact():
     assert np.all((r.face == s.n_faces - 1) == np.isclose(r.closest[:, 2], 0.5))
 
 
+@pytest.mark.parametrize("amplitude", [0.0, 0.02, 0.3])
+def test_a_moved_surface_is_measured_exactly_with_the_refitted_hierarchy(amplitude):
+    # Its vertices jittered by up to ~a third of the sphere's radius, plus one oversized
+    # triangle (split into sub-triangles that must move with it).
+    e = ellipsoid(3)
+    big = np.array([[-2.0, -2, 1.5], [3, -2, 1.5], [0.5, 4, 1.5]])
+    s = Surface(
+        np.concatenate([e.points, big]), np.concatenate([e.faces, [e.n_points + np.arange(3)]])
+    )
+    rng = np.random.default_rng(8)
+    moved = s.points + amplitude * rng.normal(size=s.points.shape) / 3
+    refit = SurfaceDistance(s).moved(moved)
+    fresh = Surface(moved, s.faces)
+    x = mixed_points(fresh, rng, 300)
+    r = refit.query(x)
+    np.testing.assert_allclose(r.distance, brute_force(fresh, x), rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(r.distance, SurfaceDistance(fresh).query(x).distance, rtol=1e-13)
+    np.testing.assert_array_equal(refit.surface.points, moved)
+
+
 def test_band_is_exact_inside_and_an_upper_bound_outside():
     s = ellipsoid(3)
     x = mixed_points(s, np.random.default_rng(7), 300)

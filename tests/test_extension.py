@@ -9,12 +9,15 @@ from scipy.spatial.transform import Rotation
 from lvstudio.engine.extension import (
     Extension,
     extend_in_increments,
-    min_quality,
     quality_weights,
 )
 from lvstudio.engine.grid import BoxGrid
 from lvstudio.engine.templates import load_template
 from lvstudio.engine.tetmesh import mean_ratio
+
+
+def min_quality(points: np.ndarray, tets: np.ndarray) -> float:
+    return float(mean_ratio(points, tets).min())
 
 #: The extension solves to a relative residual of 1e-6; displacements are that accurate.
 ACCURACY = 1e-5

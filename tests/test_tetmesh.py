@@ -11,6 +11,7 @@ from hypothesis.extra.numpy import arrays
 from lvstudio.engine.grid import BoxGrid
 from lvstudio.engine.tetmesh import (
     TetMesh,
+    all_valid,
     boundary_facets,
     cell_diameters,
     dihedral_angles,
@@ -61,6 +62,30 @@ def test_mean_ratio_is_invariant_under_similarities():
     np.testing.assert_allclose(mean_ratio(moved, tets), q, rtol=1e-10)
     tiny = 1e-4 * x  # scale-free down to small meshes
     np.testing.assert_allclose(mean_ratio(tiny, tets), q, rtol=1e-10)
+
+
+def test_mean_ratio_is_its_definition_through_the_jacobian():
+    # mu = 3 |det J|^(2/3) / |J|_F^2, J mapping the unit equilateral tetrahedron onto the cell.
+    x, tets = random_cells(4)
+    W = np.array([[1.0, 0.5, 0.5], [0.0, 3**0.5 / 2, 3**0.5 / 6], [0.0, 0.0, (2 / 3) ** 0.5]])
+    E = (x[tets[:, 1:]] - x[tets[:, :1]]).transpose(0, 2, 1)  # edge columns
+    J = E @ np.linalg.inv(W)
+    expected = 3 * np.abs(np.linalg.det(J)) ** (2 / 3) / (J**2).sum(axis=(1, 2))
+    np.testing.assert_allclose(mean_ratio(x, tets), expected, rtol=1e-12)
+
+
+def test_all_valid_says_whether_every_cell_has_positive_quality():
+    x, tets = random_cells(5)
+    assert all_valid(x, tets)
+    one_flipped = tets.copy()
+    one_flipped[7] = one_flipped[7, [1, 0, 2, 3]]
+    assert not all_valid(x, one_flipped)
+    flat = np.vstack([x, [[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]]])
+    with_flat = np.vstack([tets, len(x) + np.arange(4)[None]])
+    assert not all_valid(flat, with_flat)
+    for t in (tets, one_flipped, with_flat):
+        pts = flat if t is with_flat else x
+        assert all_valid(pts, t) == bool((mean_ratio(pts, t) > 0).all())
 
 
 def test_mean_ratio_of_inverted_cells_is_negative_with_the_same_magnitude():

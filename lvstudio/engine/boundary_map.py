@@ -350,8 +350,11 @@ def _cover(x, faces, region, rim, target: Target, parts: _Regions, rounds: int):
     probe = np.concatenate([surf.points, surf.triangles.mean(axis=1)])
     probe = probe[:: max(1, len(probe) // (4 * len(x)))]
     gaps = []
+    mesh = None
     for _ in range(rounds):
-        back = SurfaceDistance(Surface(x, faces)).query(probe)
+        # The pulls move vertices by less than an edge: refit the mesh's hierarchy.
+        mesh = SurfaceDistance(Surface(x, faces)) if mesh is None else mesh.moved(x)
+        back = mesh.query(probe)
         gaps.append(float(back.distance.max()))
         far = np.flatnonzero(back.distance > 0.1 * h)
         if not len(far):

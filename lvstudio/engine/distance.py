@@ -149,12 +149,13 @@ class DistanceResult:
     exact: np.ndarray
 
 
-def _split_large(tri: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _split_large(tri: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Split triangles much larger than the typical one into similar sub-triangles.
 
-    Returns the primitives ``(p, 3, 3)`` and their parent face ``(p,)``, grouped by parent. A
-    triangle of radius ``r`` (largest corner-to-centroid distance) becomes ``n^2`` similar
-    triangles ``1/n`` its size, ``n = ceil(r / (2 median r))``, so that no leaf is huge.
+    Returns the primitives ``(p, 3, 3)``, their parent face ``(p,)``, grouped by parent, and
+    their corners' barycentric coordinates in the parent ``(p, 3, 3)``. A triangle of radius
+    ``r`` (largest corner-to-centroid distance) becomes ``n^2`` similar triangles ``1/n`` its
+    size, ``n = ceil(r / (2 median r))``, so that no leaf is huge.
     """
     cen = tri.mean(axis=1, keepdims=True)
     radius = np.sqrt(((tri - cen) ** 2).sum(axis=2).max(axis=1))
@@ -163,14 +164,16 @@ def _split_large(tri: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     n = np.maximum(n, 1)
     keep = n == 1
     prims, parents = [tri[keep]], [np.flatnonzero(keep)]
+    bary = [np.broadcast_to(np.eye(3), (int(keep.sum()), 3, 3))]
     for k in np.unique(n[~keep]):
         faces = np.flatnonzero(n == k)
         sub = _subdivision(int(k))  # (k*k, 3, 3) barycentric corners
         corners = np.einsum("sjc,fcd->fsjd", sub, tri[faces]).reshape(-1, 3, 3)
         prims.append(corners)
         parents.append(np.repeat(faces, len(sub)))
+        bary.append(np.tile(sub, (len(faces), 1, 1)))
     order = np.argsort(np.concatenate(parents), kind="stable")
-    return np.concatenate(prims)[order], np.concatenate(parents)[order]
+    return np.concatenate(prims)[order], np.concatenate(parents)[order], np.concatenate(bary)[order]
 
 
 def _subdivision(k: int) -> np.ndarray:
@@ -205,6 +208,17 @@ def _bisection_levels(centroids: np.ndarray, depth: int) -> tuple[np.ndarray, li
     return order, bounds
 
 
+def _boxes(verts, s, owner, axes, origin) -> np.ndarray:
+    """``(k, 15)`` boxes (centre, axes, half-extents; see :class:`_Hierarchy`) of the ``k``
+    runs of ``verts (3p, 3)`` starting at ``s (k,)`` (``owner (3p,)``: each vertex's run),
+    along the orthonormal rows of ``axes (k, 3, 3)``; ``origin (k, 3)`` is any point per run
+    (the projections are taken relative to it, for round-off)."""
+    proj = np.einsum("ij,ikj->ik", verts - origin[owner], axes[owner])
+    lo, hi = np.minimum.reduceat(proj, s, axis=0), np.maximum.reduceat(proj, s, axis=0)
+    centre = origin + np.einsum("ik,ikj->ij", 0.5 * (lo + hi), axes)
+    return np.concatenate([centre, axes.reshape(-1, 9), 0.5 * (hi - lo)], axis=1)
+
+
 @dataclass(frozen=True, eq=False)
 class _Hierarchy:
     """Oriented bounding boxes of a binary tree in heap layout (children of ``i``: ``2i+1``,
@@ -235,14 +249,27 @@ class _Hierarchy:
             d = verts - mean[owner]
             cov = np.add.reduceat(d[:, :, None] * d[:, None, :], s, axis=0)
             axes = np.linalg.eigh(cov)[1].transpose(0, 2, 1)  # rows are the axes
-            proj = np.einsum("ij,ikj->ik", d, axes[owner])
-            lo, hi = np.minimum.reduceat(proj, s, axis=0), np.maximum.reduceat(proj, s, axis=0)
-            centre = mean + np.einsum("ik,ikj->ij", 0.5 * (lo + hi), axes)
-            boxes.append(np.concatenate([centre, axes.reshape(-1, 9), 0.5 * (hi - lo)], axis=1))
+            boxes.append(_boxes(verts, s, owner, axes, mean))
         box = np.ascontiguousarray(np.concatenate(boxes).T)
         start = np.concatenate([b[:-1] for b in bounds])
         stop = np.concatenate([b[1:] for b in bounds])
         return cls(box, start, stop, len(bounds) - 1)
+
+    def refit(self, prims: np.ndarray) -> _Hierarchy:
+        """The same tree over moved primitives ``prims (p, 3, 3)`` (same order): every node
+        keeps its axes and gets the box its primitives now span along them -- still a bound,
+        if a looser one the farther they moved, with no sorting and no eigen-decompositions."""
+        verts = prims.reshape(-1, 3)
+        boxes = []
+        for level in range(self.depth + 1):
+            nodes = np.arange(2**level - 1, 2 ** (level + 1) - 1)  # heap layout, level by level
+            s, count = 3 * self.start[nodes], 3 * (self.stop[nodes] - self.start[nodes])
+            owner = np.repeat(np.arange(len(s)), count)
+            axes = self.box[3:12, nodes].T.reshape(-1, 3, 3)
+            boxes.append(_boxes(verts, s, owner, axes, verts[s]))
+        return _Hierarchy(
+            np.ascontiguousarray(np.concatenate(boxes).T), self.start, self.stop, self.depth
+        )
 
     def lower_bound(self, x: np.ndarray, node: np.ndarray) -> np.ndarray:
         """(k,) lower bounds of the distance from ``x (3, k)`` to the primitives of ``node``:
@@ -278,17 +305,20 @@ class SurfaceDistance:
         if surface.n_faces == 0:
             where = surface.path or "the surface"
             raise InputError(f"{where}: has no faces to measure a distance to")
-        self.surface = surface
-        prims, parent = _split_large(surface.triangles)
+        prims, parent, bary = _split_large(surface.triangles)
         centroids = prims.mean(axis=1)
         # Deep enough for leaves of at most leaf_size, shallow enough that none is empty.
         depth = int(np.ceil(np.log2(max(len(prims) / leaf_size, 1.0))))
         depth = min(depth, int(np.floor(np.log2(len(prims)))))
         order, bounds = _bisection_levels(centroids, depth)
-        prims, centroids = prims[order], centroids[order]
-        self._parent = parent[order]
-        self._tree = _Hierarchy.build(prims, bounds)
+        self._parent, self._bary = parent[order], bary[order]
+        self._set(surface, prims[order], _Hierarchy.build(prims[order], bounds))
+
+    def _set(self, surface: Surface, prims: np.ndarray, tree: _Hierarchy) -> None:
+        self.surface = surface
+        self._tree = tree
         self._prims = np.ascontiguousarray(prims.transpose(1, 2, 0))  # (corner, xyz, p)
+        centroids = prims.mean(axis=1)
         self._kd = cKDTree(centroids)
         r2 = ((prims - centroids[:, None]) ** 2).sum(axis=2).max(axis=1)
         #: Largest distance from a primitive's centroid to its corners, in length units.
@@ -296,6 +326,18 @@ class SurfaceDistance:
         # Round-off allowance of the pruning test, so that a node at exactly the best distance
         # is kept.
         self._slack = TOL.merge * surface.diagonal
+
+    def moved(self, points: np.ndarray) -> SurfaceDistance:
+        """The same surface with its vertices at ``points (n, 3)``, for a surface that moves a
+        little between queries: the hierarchy keeps its tree and axes and only refits its
+        boxes (~3x cheaper than a new one). Exact all the same; its searches slow down as
+        the motion loosens the boxes, so rebuild after large motions."""
+        surface = Surface(points, self.surface.faces)
+        prims = np.einsum("pjc,pcd->pjd", self._bary, surface.triangles[self._parent])
+        new = object.__new__(SurfaceDistance)
+        new._parent, new._bary = self._parent, self._bary
+        new._set(surface, prims, self._tree.refit(prims))
+        return new
 
     def query(
         self, x: np.ndarray, band: float | None = None, signed: bool = False

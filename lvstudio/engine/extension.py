@@ -20,7 +20,7 @@ import numpy as np
 from . import fem
 from .fem import P1Basis
 from .solvers import SPDSolver, rigid_body_modes
-from .tetmesh import TetMesh, mean_ratio
+from .tetmesh import TetMesh, all_valid, mean_ratio
 
 #: Relative residual of the extension solves: displacements to 1e-6 of their size are far
 #: below any tolerance on the mesh, and each decade costs ~3 CG iterations.
@@ -110,10 +110,6 @@ class Extension:
         return n
 
 
-def min_quality(points: np.ndarray, tets: np.ndarray) -> float:
-    return float(mean_ratio(points, tets).min())
-
-
 def extend_in_increments(
     points0: np.ndarray,
     tets: np.ndarray,
@@ -154,7 +150,7 @@ def extend_in_increments(
             # With the weights of x fixed the extension is linear in the boundary motion, so
             # half the increment is half the displacement: a split needs no second solve.
             trial = x + (h / h0) * d
-            if min_quality(trial, tets) > 0 or h <= step / 2**max_subdivisions:
+            if all_valid(trial, tets) or h <= step / 2**max_subdivisions:
                 break
             h *= 0.5
             split += 1

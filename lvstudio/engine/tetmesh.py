@@ -6,6 +6,7 @@ All functions are vectorised over cells. Shapes follow one layout: ``points (n, 
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -87,9 +88,28 @@ class TetMesh:
 
 def signed_volumes(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
     """(m,) float64: signed volumes of the cells ``tets (m, 4)`` over ``points (n, 3)``."""
-    x = points[tets]
-    a, b, c = x[:, 1] - x[:, 0], x[:, 2] - x[:, 0], x[:, 3] - x[:, 0]
-    return np.einsum("ij,ij->i", a, np.cross(b, c)) / 6.0
+    return _corners_and_det(points, tets)[1] / 6.0
+
+
+def _corners_and_det(points: np.ndarray, tets: np.ndarray):
+    """The corners ``(x0, x1, x2, x3)``, each ``(3, m)``, and ``det [x1-x0, x2-x0, x3-x0]``
+    ``(m,)`` (six times the signed volume). Every gather is one coordinate of one corner, so
+    all the arithmetic runs on contiguous (m,) rows (~3x faster than on ``(m, 3)`` rows)."""
+    pt = np.ascontiguousarray(points.T)
+    x = tuple(pt[:, np.ascontiguousarray(tets[:, k])] for k in range(4))
+    a, b, c = x[1] - x[0], x[2] - x[0], x[3] - x[0]
+    det = (
+        a[0] * (b[1] * c[2] - b[2] * c[1])
+        + a[1] * (b[2] * c[0] - b[0] * c[2])
+        + a[2] * (b[0] * c[1] - b[1] * c[0])
+    )
+    return x, det
+
+
+def all_valid(points: np.ndarray, tets: np.ndarray) -> bool:
+    """Whether no cell is inverted or degenerate (``mean_ratio(points, tets) > 0`` everywhere)."""
+    det = _corners_and_det(points, tets)[1]
+    return bool(len(det) == 0 or (det > TOL.inverted * np.abs(det).mean()).all())
 
 
 def barycentric_gradients(points: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -139,17 +159,9 @@ def mean_ratio(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
         ones, so ``q <= 0`` counts the invalid cells.
     """
     # With the unit equilateral reference, mu = 12 (3 V)^(2/3) / (sum of the squared edge
-    # lengths): no 3x3 products per cell. Every gather is one coordinate of one corner, so
-    # all the arithmetic runs on contiguous (m,) rows.
-    pt = np.ascontiguousarray(points.T)
-    x0, x1, x2, x3 = (pt[:, np.ascontiguousarray(tets[:, k])] for k in range(4))
-    a, b, c = x1 - x0, x2 - x0, x3 - x0
-    det = (  # 6 V
-        a[0] * (b[1] * c[2] - b[2] * c[1])
-        + a[1] * (b[2] * c[0] - b[0] * c[2])
-        + a[2] * (b[0] * c[1] - b[1] * c[0])
-    )
-    length2 = sum(_norm2(e) for e in (a, b, c, x2 - x1, x3 - x2, x1 - x3))
+    # lengths): no 3x3 products per cell.
+    (x0, x1, x2, x3), det = _corners_and_det(points, tets)
+    length2 = sum(_norm2(u - v) for u, v in itertools.combinations((x0, x1, x2, x3), 2))
     with np.errstate(divide="ignore", invalid="ignore"):
         mu = 12.0 * np.cbrt(0.5 * np.abs(det)) ** 2 / length2
     mu = np.where(length2 > 0, mu, 0.0)
