@@ -15,7 +15,7 @@ worker (and to the first engine event of the real pipeline), and the throughput 
 messages carrying 27.6k-vertex arrays (points 27,600 x 3 and 150,000 cell qualities, float64)
 through shared memory and through the pipe.
 
-    python benchmarks/series_workers.py [--template 27.6k] [--frames 34] [--how follow|fit]
+    python benchmarks/series_workers.py [--template auto] [--frames 34] [--how follow|fit]
     python benchmarks/series_workers.py --protocol
 """
 
@@ -167,7 +167,11 @@ def protocol_benchmark() -> None:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--template", default="27.6k", help="frame 0's template (default 27.6k)")
+    p.add_argument(
+        "--template",
+        default="auto",
+        help="frame 0's template (default: the fit's own default, chosen from the LV's shape)",
+    )
     p.add_argument("--frames", type=int, default=34, help="first N frames (default 34)")
     p.add_argument("--folder", type=Path, help="the series' folder (default assets/phantom)")
     p.add_argument("--how", choices=("follow", "fit"), default="follow")
