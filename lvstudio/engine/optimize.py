@@ -136,11 +136,14 @@ def _stars_cached(tets: np.ndarray, free: np.ndarray) -> list[_Star]:
 
 def _stars(tets: np.ndarray, free: np.ndarray) -> list[_Star]:
     """The independent sets of the free vertices, with their incident cells."""
+    # Only the cells with a free vertex matter (all of them when smoothing the interior, a
+    # few hundred of 10^5 when optimising the worst cells).
+    tets = tets[free[tets].any(axis=1)]
     colour = _colouring(tets, free)
     local = tets[:, _STAR].reshape(-1, 4)  # row 4c + k: vertex tets[c, k] first
     keep = free[local[:, 0]]
     local = local[keep]
-    key = colour[local[:, 0]] * (tets.max() + 1) + local[:, 0]
+    key = colour[local[:, 0]] * len(free) + local[:, 0]
     local = local[np.argsort(key, kind="stable")]
     col = colour[local[:, 0]]
     bounds = np.searchsorted(col, np.arange(int(col.max()) + 2 if len(col) else 0))
