@@ -199,3 +199,16 @@ def test_tags_alone_give_the_maps_regions_and_rims(phantom_fit):
     inside = np.setdiff1d(np.arange(res.mesh.n_points), bnd.vertices)
     assert not slide[inside].any()
     assert (project.region[inside] == -1).all()
+
+
+def test_the_apex_landmark_stays_on_the_targets_tip(phantom_sample, quick):
+    # The end-systolic frame's pointed apex: the coverage pulls come after the landmark, and
+    # carried it 1.4 mm off the tip before they held it.
+    from lvstudio.api import load_target
+
+    es = phantom_sample.path.with_name("heart_t12.off")
+    target = load_target(es, faces=phantom_sample.faces)
+    _, bmap = _placed_map(target, quick["template"])
+    on_tip = np.linalg.norm(bmap.points - np.asarray(bmap.info["apex"]), axis=1) == 0.0
+    assert on_tip.sum() == 1
+    assert bmap.pinned[on_tip].all()

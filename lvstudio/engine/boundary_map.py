@@ -281,9 +281,11 @@ def map_boundary(
             mine = (region == k) & ~rim
             x = relax_on_surface(x, bnd.local, parts.project(k), iterations=relax, fixed=~mine)
     apex = _apex_vertex(x, target, region, rim)
+    held = rim.copy()  # what the coverage pulls may not move: the rims and the apex landmark
     if apex is not None:
         x[apex[0]] = surf.points[apex[1]]
-    x, info["coverage"] = _cover(x, bnd.local, region, rim, target, parts, cover)
+        held[apex[0]] = True
+    x, info["coverage"] = _cover(x, bnd.local, region, held, target, parts, cover)
     info["rim_vertices"] = int(rim.sum())
     info["regions"] = {int(k): int((facet_region == k).sum()) for k in np.unique(facet_region)}
     pinned = _pinned(target, parts, x)
@@ -333,17 +335,17 @@ def _apex_vertex(x, target: Target, region, rim) -> tuple[int, int] | None:
     return int(near), int(tip)
 
 
-def _cover(x, faces, region, rim, target: Target, parts: _Regions, rounds: int):
+def _cover(x, faces, region, held, target: Target, parts: _Regions, rounds: int):
     """Pull mesh vertices towards the parts of the target the mesh does not cover yet.
 
     Each target vertex farther than a tenth of a mean edge from the mesh attracts its nearest
-    movable mesh vertex (rim vertices stay on their rims); attracted vertices move halfway,
+    movable mesh vertex (``held`` ones -- rims, landmarks -- stay); attracted vertices move halfway,
     along the target (re-projected onto their own region), unless the move would turn a
     facet against its neighbours'. Returns the positions and the largest gap per round.
     """
     surf = target.surface
     h = float(np.linalg.norm(x[faces] - np.roll(x[faces], 1, axis=1), axis=2).mean())
-    movable = np.flatnonzero(~rim)
+    movable = np.flatnonzero(~held)
     # The target's vertices and face centres (what the report's Hausdorff distance samples);
     # a target much finer than the template says nothing more: at most four per mesh vertex
     # (every k-th, deterministic).
