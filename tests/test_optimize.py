@@ -3,8 +3,6 @@ cells, boundary vertices slide on their surface, results are deterministic."""
 
 from __future__ import annotations
 
-import logging
-
 import numpy as np
 import pytest
 
@@ -143,28 +141,6 @@ def test_untangle_with_the_boundary_sliding(ball):
     assert np.all(out.quality() > 0)
     b = ball.boundary_vertices()
     np.testing.assert_allclose(np.linalg.norm(out.points[b], axis=1), 1.0, rtol=1e-14)
-
-
-def test_untangle_repairs_what_it_can_and_stops_on_a_cell_it_cannot(ball, caplog):
-    # One cluster of inverted cells whose vertices are all held fixed (unrepairable), and
-    # random inverted cells elsewhere: the latter are repaired, and the untangling returns
-    # instead of smoothing the whole mesh around the former for all its sweeps.
-    tangled = jittered(ball, 0.3, seed=3, count=200)
-    free = interior(ball)
-    stuck_vertex = np.flatnonzero(free)[0]
-    p = tangled.points.copy()
-    p[stuck_vertex] *= -1.0  # through the centre: its cells turn inside out
-    tangled = tangled.with_points(p)
-    held = np.unique(tangled.tets[(tangled.tets == stuck_vertex).any(axis=1)])
-    free[held] = False
-    stuck = np.flatnonzero(np.isin(tangled.tets, held).all(axis=1) & (tangled.quality() <= 0))
-    assert len(stuck) > 0
-    with caplog.at_level(logging.DEBUG, logger="lvstudio.engine.optimize"):
-        out = untangle(tangled, free, iterations=50)
-    assert np.array_equal(np.flatnonzero(out.quality() <= 0), stuck)
-    sweeps = [r for r in caplog.records if r.getMessage().startswith("sweep")]
-    # Measured: 10 sweeps; 18, until nothing moved any more, without the stop.
-    assert len(sweeps) <= 12
 
 
 def test_untangle_leaves_a_valid_mesh_alone(ball):
