@@ -53,8 +53,6 @@ def project_points(project: Projector, points: np.ndarray, vertices: np.ndarray)
 
 # Even permutations putting local vertex k first: the other three keep the cell's orientation.
 _STAR = np.array([[0, 1, 2, 3], [1, 0, 3, 2], [2, 3, 0, 1], [3, 2, 1, 0]])
-#: Untangling stops after this many sweeps without a new low of inverted cells.
-_UNTANGLE_PATIENCE = 5
 # Step fractions of the line search, longest first.
 _STEPS = 0.5 ** np.arange(5)
 
@@ -342,7 +340,6 @@ def _optimise(mesh, free, iterations, project, untangling: bool, power=1.0) -> T
         near[tets[6.0 * signed_volumes(points, tets) <= cfg.vol_floor].ravel()] = True
         near[tets[near[tets].any(axis=1)].ravel()] = True
         active &= near
-    fewest, since = np.inf, 0  # the fewest inverted cells so far, sweeps since
     for it in range(iterations):
         normals = vertex_normals(points, facets) if cfg.slide.any() else None
         n_moved = 0
@@ -357,13 +354,8 @@ def _optimise(mesh, free, iterations, project, untangling: bool, power=1.0) -> T
             active &= free
             n_moved += int(moved.sum())
         log.debug("sweep %d moved %d vertices", it + 1, n_moved)
-        if untangling:
-            left = int(np.sum(6.0 * signed_volumes(points, tets) <= cfg.vol_floor))
-            fewest, since = (left, 0) if left < fewest else (fewest, since + 1)
-            # Cells that free vertices cannot repair keep the untangling busy smoothing
-            # ever more of the mesh around them: stop and let the caller free more.
-            if left == 0 or since >= _UNTANGLE_PATIENCE:
-                break
+        if untangling and not np.any(6.0 * signed_volumes(points, tets) <= cfg.vol_floor):
+            break
         if not active.any():
             break
     return mesh.with_points(points)
