@@ -19,6 +19,7 @@ from lvstudio.engine.tetmesh import mean_ratio
 def min_quality(points: np.ndarray, tets: np.ndarray) -> float:
     return float(mean_ratio(points, tets).min())
 
+
 #: The extension solves to a relative residual of 1e-6; displacements are that accurate.
 ACCURACY = 1e-5
 
