@@ -215,17 +215,23 @@ def _newton_direction(t: _Terms, star: _Star, delta: np.ndarray, power: float = 
         # Hessian 6G I + B (gL gV' + gV gL') + C gV gV' = 6G I + M gV' + gV M',
         # with M = B gL + C/2 gV.
         M = B[:, None] * gL + (0.5 * C)[:, None] * gV
-        # e^p: gradient p e^(p-1) grad, Hessian p e^(p-1) H_e + p (p-1) e^(p-2) grad grad'.
-        w1 = power * e ** (power - 1.0) if power != 1.0 else np.ones_like(e)
-        MV = np.add.reduceat((w1[:, None] * M)[:, :, None] * gV[:, None, :], star.starts, axis=0)
-        H = MV + MV.transpose(0, 2, 1)
-        H += np.add.reduceat(6.0 * G * w1, star.starts)[:, None, None] * np.eye(3)
+        G6 = 6.0 * G
+        extra = None
         if power != 1.0:
+            # e^p: gradient p e^(p-1) grad_e, Hessian p e^(p-1) H_e + p (p-1) e^(p-2) grad_e
+            # grad_e'; scaling M, 6G and grad by p e^(p-1) gives the first term.
             w2 = power * (power - 1.0) * e ** (power - 2.0)
-            H += np.add.reduceat(
+            extra = np.add.reduceat(
                 (w2[:, None] * grad)[:, :, None] * grad[:, None, :], star.starts, axis=0
             )
-        g = np.add.reduceat(w1[:, None] * grad, star.starts, axis=0)
+            w1 = power * e ** (power - 1.0)
+            M, G6, grad = w1[:, None] * M, w1 * G6, w1[:, None] * grad
+        MV = np.add.reduceat(M[:, :, None] * gV[:, None, :], star.starts, axis=0)
+        H = MV + MV.transpose(0, 2, 1)
+        H += np.add.reduceat(G6, star.starts)[:, None, None] * np.eye(3)
+        if extra is not None:
+            H += extra
+        g = np.add.reduceat(grad, star.starts, axis=0)
     # A vertex of an inverted cell has no finite energy without regularisation: it stays put.
     bad = ~(np.isfinite(g).all(axis=1) & np.isfinite(H).all(axis=(1, 2)))
     g[bad], H[bad] = 0.0, np.eye(3)
