@@ -108,8 +108,13 @@ def _corners_and_det(points: np.ndarray, tets: np.ndarray):
 
 def all_valid(points: np.ndarray, tets: np.ndarray) -> bool:
     """Whether no cell is inverted or degenerate (``mean_ratio(points, tets) > 0`` everywhere)."""
-    det = _corners_and_det(points, tets)[1]
-    return bool(len(det) == 0 or (det > TOL.inverted * np.abs(det).mean()).all())
+    return bool(_valid(_corners_and_det(points, tets)[1]).all())
+
+
+def _valid(det: np.ndarray) -> np.ndarray:
+    """(m,) bool: cells whose ``det (m,)`` is positive beyond round-off (:data:`TOL.inverted`
+    of the mean ``|det|``), the one test of validity."""
+    return det > TOL.inverted * (np.abs(det).mean() if len(det) else 0.0)
 
 
 def barycentric_gradients(points: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -165,8 +170,7 @@ def mean_ratio(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
     with np.errstate(divide="ignore", invalid="ignore"):
         mu = 12.0 * np.cbrt(0.5 * np.abs(det)) ** 2 / length2
     mu = np.where(length2 > 0, mu, 0.0)
-    scale = np.abs(det).mean() if len(det) else 0.0
-    return np.where(det > TOL.inverted * scale, mu, np.where(det < 0, -mu, 0.0))
+    return np.where(_valid(det), mu, np.where(det < 0, -mu, 0.0))
 
 
 def _norm2(u: np.ndarray) -> np.ndarray:
