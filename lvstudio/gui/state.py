@@ -319,19 +319,17 @@ class Selection:
         self._editing = False
 
     def undo(self) -> bool:
-        if not self._undo:
-            return False
-        self._redo.append(self.faces)
-        self.faces = self._undo.pop()
-        self._editing = False
-        self.changed.emit(self.faces)
-        return True
+        return self._step(self._undo, self._redo)
 
     def redo(self) -> bool:
-        if not self._redo:
+        return self._step(self._redo, self._undo)
+
+    def _step(self, back: list, forth: list) -> bool:
+        """Make the last selection of ``back`` the current one, keeping this one in ``forth``."""
+        if not back:
             return False
-        self._undo.append(self.faces)
-        self.faces = self._redo.pop()
+        forth.append(self.faces)
+        self.faces = back.pop()
         self._editing = False
         self.changed.emit(self.faces)
         return True
