@@ -8,6 +8,7 @@ here computes a field: the fit, the sweep and the series run in worker processes
 
 from __future__ import annotations
 
+import gc
 import json
 import logging
 import tempfile
@@ -707,7 +708,7 @@ class MainWindow(QtWidgets.QMainWindow):
         self._pending_context = context
         self.zoom_to_selection()
         self.notify(f"fit started on {frame.path.name}, faces {self.selection.text}")
-        self.poll_timer.start()
+        self._watch_run()
         self._update_actions()
         self._show_status()
         return True
@@ -721,6 +722,18 @@ class MainWindow(QtWidgets.QMainWindow):
             self.batch.cancel()
             self.notify(f"cancelling the {self.batch_kind}…", "warning")
 
+    def _watch_run(self) -> None:
+        """Poll a run that was just started, with the objects alive now frozen out of the
+        garbage collector until no run is left (see :meth:`poll`).
+
+        A full collection walks every object of the process: 120-180 ms measured in a window
+        with VTK, Qt and a few runs behind it, long enough to stall the timers that keep the
+        views live. Frozen (``gc.freeze``), the old objects are not walked, so a collection
+        during the run only sees the run's own; they go back to the collector when it ends.
+        """
+        gc.freeze()
+        self.poll_timer.start()
+
     def poll(self) -> None:
         """Read every worker's new messages (the poll timer's slot)."""
         if self.report_job is not None:
@@ -731,6 +744,8 @@ class MainWindow(QtWidgets.QMainWindow):
                 self.run.apply(msgs)
         if self.batch is not None and not self.batch.done:
             self._poll_batch()
+        if not self.busy and gc.get_freeze_count():
+            gc.unfreeze()
         if not self.busy and self.report_job is None:
             self.poll_timer.stop()
             self._update_actions()
@@ -881,7 +896,7 @@ class MainWindow(QtWidgets.QMainWindow):
         self.notify(
             f"sweep of {len(points)} fits started in {workdir} ({runner.PARALLEL_FITS} at a time)"
         )
-        self.poll_timer.start()
+        self._watch_run()
         self._update_actions()
         self._show_batch_progress()
         return True
@@ -914,7 +929,7 @@ class MainWindow(QtWidgets.QMainWindow):
         self.notify(
             f"fitting {len(self.series)} frames in {workdir} ({runner.PARALLEL_FITS} at a time)"
         )
-        self.poll_timer.start()
+        self._watch_run()
         self._update_actions()
         self._show_batch_progress()
         return True
@@ -1242,6 +1257,7 @@ class MainWindow(QtWidgets.QMainWindow):
         if self._shut:
             return
         self._shut = True
+        gc.unfreeze()
         if self._spare is not None:
             self._spare.close()
         self.poll_timer.stop()

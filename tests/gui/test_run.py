@@ -3,6 +3,7 @@ mesh, reference images, responsiveness, export, same result as the API, crash an
 
 from __future__ import annotations
 
+import gc
 import json
 import os
 import time
@@ -64,9 +65,13 @@ def fitted(lv_app, tmp_path_factory):
     steps_seen: list[int] = []
     last = [time.perf_counter()]
 
+    frozen: list[int] = []
+
     def probe():
         now = time.perf_counter()
         gaps.append((now - last[0], w.run.stage))
+        if w.busy:
+            frozen.append(gc.get_freeze_count())
         last[0] = now
 
     w.run.changed.connect(lambda aspects: steps_seen.append(len(w.run.history)))
@@ -85,7 +90,13 @@ def fitted(lv_app, tmp_path_factory):
     timer.stop()
     turn.stop()
     settle(w)
-    yield SimpleNamespace(window=w, gaps=gaps, steps_seen=steps_seen)
+    yield SimpleNamespace(
+        window=w,
+        gaps=gaps,
+        steps_seen=steps_seen,
+        frozen=frozen,
+        frozen_after=gc.get_freeze_count(),
+    )
     w.shutdown()
     w.close()
 
@@ -167,6 +178,12 @@ def test_a_timer_never_waits_more_than_100_ms_during_the_fit(fitted):
         f"the probe timer waited {1e3 * worst[0]:.0f} ms during stage {worst[1]!r} "
         f"(median {1e3 * np.median(gaps):.1f} ms)"
     )
+
+
+def test_a_run_keeps_the_objects_older_than_it_out_of_the_garbage_collector(fitted):
+    # What keeps full collections (120-180 ms in a long session) from stalling the timers.
+    assert min(fitted.frozen) > 10_000
+    assert fitted.frozen_after == 0
 
 
 def test_export_writes_what_the_cli_writes_for_the_same_parameters(fitted, tmp_path):
