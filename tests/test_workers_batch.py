@@ -323,20 +323,20 @@ def test_ctrl_c_keeps_the_finished_frames_and_writes_the_summary(tmp_path):
 
 
 def test_a_correspondence_series_is_frame_0_then_parallel_chunks():
-    from lvstudio.workers.series import correspondence_jobs, split
+    from lvstudio.workers.series import correspondence_jobs, deal
 
-    assert split(list(range(7)), 3) == [[0, 1, 2], [3, 4], [5, 6]]
-    assert split([1], 4) == [[1]]
+    assert deal(list(range(7)), 3) == [[0, 3, 6], [1, 4], [2, 5]]
+    assert deal([1], 4) == [[1]]
     frames = [Frame(f"t{k}", Path(f"t{k}.off"), Path(f"out/t{k}.vtu")) for k in range(6)]
     plan = correspondence_jobs(frames, FitSettings(), "from-first", chunks=2)
     assert [(job.id, job.deps, [f.name for f in group]) for job, group in plan] == [
         ("t0", (), ["t0"]),
-        ("t1..t3", ("t0",), ["t1", "t2", "t3"]),
-        ("t4..t5", ("t0",), ["t4", "t5"]),
+        ("t1,t3,..,t5", ("t0",), ["t1", "t3", "t5"]),
+        ("t2,t4", ("t0",), ["t2", "t4"]),
     ]
     kw = plan[1][0].kwargs({"t0": {"reference": "REF"}})
     assert kw["reference"] == "REF"
-    assert kw["frames"] == [(f"t{k}.off", f"out/t{k}.vtu") for k in (1, 2, 3)]
+    assert kw["frames"] == [(f"t{k}.off", f"out/t{k}.vtu") for k in (1, 3, 5)]
     assert not kw["chain"]
     chain = correspondence_jobs(frames, FitSettings(), "chain", chunks=2)
     assert [job.id for job, _ in chain] == ["t0", "t1..t5"]

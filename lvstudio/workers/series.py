@@ -154,16 +154,16 @@ def follow_frames(
     return records
 
 
-def split(items: Sequence, parts: int) -> list[list]:
-    """``items`` in ``parts`` contiguous runs whose lengths differ by at most one."""
+def deal(items: Sequence, parts: int) -> list[list]:
+    """``items`` dealt round-robin into ``parts`` lists (item ``k`` to list ``k % parts``),
+    whose lengths differ by at most one.
+
+    Dealt rather than cut into runs: the frames far from frame 0 in the cycle (end-systole)
+    take longest to follow, and contiguous runs put them all in one chunk (measured on the
+    phantom: 62 s against 56 s of work for two chunks of 17 and 16 frames).
+    """
     parts = max(1, min(parts, len(items)))
-    q, r = divmod(len(items), parts)
-    out, start = [], 0
-    for k in range(parts):
-        n = q + (k < r)
-        out.append(list(items[start : start + n]))
-        start += n
-    return out
+    return [list(items[k::parts]) for k in range(parts)]
 
 
 def correspondence_jobs(
@@ -174,12 +174,12 @@ def correspondence_jobs(
 ) -> list[tuple[graph.Job, list[Frame]]]:
     """The jobs of a series fitted by surface correspondence, each with the frames it fits.
 
-    Frame 0's fit is one job; the later frames follow it in ``chunks`` jobs of contiguous
-    frames ("from-first": all after frame 0, in parallel), or in a single job ("chain": each
-    frame follows the previous one, so there is nothing to run in parallel). A chunk runs in
-    one process, which pays the start-up (~1 s of imports) and the reference's transfer once
-    for all its frames. The frames must share one connectivity (a model-based segmentation, the
-    phantom).
+    Frame 0's fit is one job; the later frames follow it in ``chunks`` jobs of frames dealt
+    round-robin (:func:`deal`; "from-first": all after frame 0, in parallel), or in a single
+    job ("chain": each frame follows the previous one, so there is nothing to run in
+    parallel). A chunk runs in one process, which pays the start-up (~1 s of imports) and the
+    reference's transfer once for all its frames. The frames must share one connectivity (a
+    model-based segmentation, the phantom).
     """
     if mode not in ("chain", "from-first"):
         raise ValueError(f"series mode {mode!r}; expected chain or from-first")
@@ -196,7 +196,7 @@ def correspondence_jobs(
         {"input": str(first.input), "output": str(first.output), **common},
     )
     plan = [(ref, [first])]
-    groups = [list(frames[1:])] if mode == "chain" else split(frames[1:], chunks)
+    groups = [list(frames[1:])] if mode == "chain" else deal(frames[1:], chunks)
     for group in groups:
         if not group:
             continue
@@ -206,7 +206,11 @@ def correspondence_jobs(
             "chain": mode == "chain",
             **common,
         }
-        name = group[0].name if len(group) == 1 else f"{group[0].name}..{group[-1].name}"
+        names = [f.name for f in group]
+        if mode == "chain" and len(names) > 1:
+            name = f"{names[0]}..{names[-1]}"
+        else:
+            name = ",".join(names if len(names) <= 2 else [*names[:2], "..", names[-1]])
         job = graph.Job(
             name,
             "lvstudio.workers.series:follow_frames",
