@@ -16,6 +16,7 @@ messages carrying 27.6k-vertex arrays (points 27,600 x 3 and 150,000 cell qualit
 through shared memory and through the pipe.
 
     python benchmarks/series_workers.py [--template auto] [--frames 34] [--how follow|fit]
+                                        [--repeat N]
     python benchmarks/series_workers.py --protocol
 """
 
@@ -73,17 +74,25 @@ def series_benchmark(args) -> None:
     paths = paths[: args.frames]
     print(f"{len(paths)} frames, LV faces {faces}, template {args.template}, {args.how}")
     results = {}
+    walls: dict[int, list[float]] = {1: [], 2: []}
     with tempfile.TemporaryDirectory(prefix="lvstudio-bench-") as tmp:
-        for workers in (1, 2):
-            out = Path(tmp) / f"w{workers}"
-            wall, rows = run_series(
-                paths, faces, args.template, workers, out, args.how, args.allow_invalid
-            )
-            bad = [r for r in rows if r["status"] != "ok"]
-            if bad:
-                raise SystemExit(f"--workers {workers}: {bad[0]['frame']}: {bad[0]['error']}")
-            meshes = {p.name: p.read_bytes() for p in sorted(out.glob("*.vtu"))}
-            results[workers] = (wall, rows, meshes)
+        # Alternating 1, 2, 1, 2, ...: a drift of the machine's speed (shared hosts) then
+        # touches both, and the best of each is compared.
+        for r in range(args.repeat):
+            for workers in (1, 2):
+                out = Path(tmp) / f"w{workers}-{r}"
+                wall, rows = run_series(
+                    paths, faces, args.template, workers, out, args.how, args.allow_invalid
+                )
+                bad = [r for r in rows if r["status"] != "ok"]
+                if bad:
+                    raise SystemExit(f"--workers {workers}: {bad[0]['frame']}: {bad[0]['error']}")
+                meshes = {p.name: p.read_bytes() for p in sorted(out.glob("*.vtu"))}
+                walls[workers].append(wall)
+                if wall == min(walls[workers]):
+                    results[workers] = (wall, rows, meshes)
+                if workers in results and results[workers][2] != meshes:
+                    raise SystemExit(f"--workers {workers}: repeat {r} wrote other meshes")
     w1, rows1, m1 = results[1]
     inverted = sum(r["inverted"] or 0 for r in rows1)
     if inverted:
@@ -93,6 +102,7 @@ def series_benchmark(args) -> None:
         f"{sum(r['time_s'] for r in rows1[1:]) / max(len(rows1) - 1, 1):.2f} s each "
         f"(inside the worker, --workers 1)"
     )
+    print(f"best of {args.repeat} alternating runs each; all walls: {walls}")
     print(f"{'workers':>7}  {'wall s':>7}  {'speed-up':>8}  {'x of w1':>7}  identical meshes")
     for workers, (wall, _, meshes) in results.items():
         same = (
@@ -173,6 +183,9 @@ def main() -> None:
         help="frame 0's template (default: the fit's own default, chosen from the LV's shape)",
     )
     p.add_argument("--frames", type=int, default=34, help="first N frames (default 34)")
+    p.add_argument(
+        "--repeat", type=int, default=1, help="runs of each, alternating; the best counts"
+    )
     p.add_argument("--folder", type=Path, help="the series' folder (default assets/phantom)")
     p.add_argument("--how", choices=("follow", "fit"), default="follow")
     p.add_argument("--allow-invalid", action="store_true", help="keep meshes with inverted cells")
