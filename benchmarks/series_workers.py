@@ -16,7 +16,7 @@ messages carrying 27.6k-vertex arrays (points 27,600 x 3 and 150,000 cell qualit
 through shared memory and through the pipe.
 
     python benchmarks/series_workers.py [--template auto] [--frames 34] [--how follow|fit]
-                                        [--repeat N]
+                                        [--repeat 2]
     python benchmarks/series_workers.py --protocol
 """
 
@@ -184,7 +184,7 @@ def main() -> None:
     )
     p.add_argument("--frames", type=int, default=34, help="first N frames (default 34)")
     p.add_argument(
-        "--repeat", type=int, default=1, help="runs of each, alternating; the best counts"
+        "--repeat", type=int, default=2, help="runs of each, alternating; the best counts (2)"
     )
     p.add_argument("--folder", type=Path, help="the series' folder (default assets/phantom)")
     p.add_argument("--how", choices=("follow", "fit"), default="follow")
