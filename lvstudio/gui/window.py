@@ -116,6 +116,7 @@ class MainWindow(QtWidgets.QMainWindow):
         self.last_error = ""
         self._error_box: QtWidgets.QMessageBox | None = None
         self._shut = False
+        self._frozen = False  # objects frozen out of the garbage collector for a run
 
         self.queue = RenderQueue(self)
         self._build_views()
@@ -732,6 +733,7 @@ class MainWindow(QtWidgets.QMainWindow):
         during the run only sees the run's own; they go back to the collector when it ends.
         """
         gc.freeze()
+        self._frozen = True
         self.poll_timer.start()
 
     def poll(self) -> None:
@@ -744,8 +746,10 @@ class MainWindow(QtWidgets.QMainWindow):
                 self.run.apply(msgs)
         if self.batch is not None and not self.batch.done:
             self._poll_batch()
-        if not self.busy and gc.get_freeze_count():
+        if self._frozen and not self.busy:
+            # (gc.get_freeze_count() would walk every frozen object: a flag is free.)
             gc.unfreeze()
+            self._frozen = False
         if not self.busy and self.report_job is None:
             self.poll_timer.stop()
             self._update_actions()

@@ -70,11 +70,15 @@ def fitted(lv_app, tmp_path_factory):
     def probe():
         now = time.perf_counter()
         gaps.append((now - last[0], w.run.stage))
-        if w.busy:
-            frozen.append(gc.get_freeze_count())
         last[0] = now
 
-    w.run.changed.connect(lambda aspects: steps_seen.append(len(w.run.history)))
+    def changed(aspects):
+        steps_seen.append(len(w.run.history))
+        # Once: gc.get_freeze_count walks every frozen object (~10 ms here).
+        if w.busy and not frozen:
+            frozen.append(gc.get_freeze_count())
+
+    w.run.changed.connect(changed)
     timer = QtCore.QTimer()
     timer.setInterval(PROBE_MS)
     timer.timeout.connect(probe)
