@@ -74,9 +74,12 @@ def fitted(lv_app, tmp_path_factory):
 
     def changed(aspects):
         steps_seen.append(len(w.run.history))
-        # Once: gc.get_freeze_count walks every frozen object (~10 ms here).
+        # Once: gc.get_freeze_count walks every frozen object (10-40 ms), the test's own
+        # time, which the probe does not count against the window.
         if w.busy and not frozen:
+            t = time.perf_counter()
             frozen.append(gc.get_freeze_count())
+            last[0] += time.perf_counter() - t
 
     w.run.changed.connect(changed)
     timer = QtCore.QTimer()
