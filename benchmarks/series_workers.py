@@ -78,9 +78,9 @@ def series_benchmark(args) -> None:
     with tempfile.TemporaryDirectory(prefix="lvstudio-bench-") as tmp:
         # Alternating 1, 2, 1, 2, ...: a drift of the machine's speed (shared hosts) then
         # touches both, and the best of each is compared.
-        for r in range(args.repeat):
+        for rep in range(args.repeat):
             for workers in (1, 2):
-                out = Path(tmp) / f"w{workers}-{r}"
+                out = Path(tmp) / f"w{workers}-{rep}"
                 wall, rows = run_series(
                     paths, faces, args.template, workers, out, args.how, args.allow_invalid
                 )
@@ -88,11 +88,12 @@ def series_benchmark(args) -> None:
                 if bad:
                     raise SystemExit(f"--workers {workers}: {bad[0]['frame']}: {bad[0]['error']}")
                 meshes = {p.name: p.read_bytes() for p in sorted(out.glob("*.vtu"))}
+                # Against the kept run before a faster one replaces it, so every repeat counts.
+                if workers in results and results[workers][2] != meshes:
+                    raise SystemExit(f"--workers {workers}: repeat {rep} wrote other meshes")
                 walls[workers].append(wall)
                 if wall == min(walls[workers]):
                     results[workers] = (wall, rows, meshes)
-                if workers in results and results[workers][2] != meshes:
-                    raise SystemExit(f"--workers {workers}: repeat {r} wrote other meshes")
     w1, rows1, m1 = results[1]
     inverted = sum(r["inverted"] or 0 for r in rows1)
     if inverted:
