@@ -736,6 +736,13 @@ class MainWindow(QtWidgets.QMainWindow):
         self._frozen = True
         self.poll_timer.start()
 
+    def _thaw(self) -> None:
+        """Give the objects :meth:`_watch_run` froze back to the garbage collector (a flag
+        says whether it did: ``gc.get_freeze_count()`` would walk every frozen object)."""
+        if self._frozen:
+            gc.unfreeze()
+            self._frozen = False
+
     def poll(self) -> None:
         """Read every worker's new messages (the poll timer's slot)."""
         if self.report_job is not None:
@@ -746,10 +753,8 @@ class MainWindow(QtWidgets.QMainWindow):
                 self.run.apply(msgs)
         if self.batch is not None and not self.batch.done:
             self._poll_batch()
-        if self._frozen and not self.busy:
-            # (gc.get_freeze_count() would walk every frozen object: a flag is free.)
-            gc.unfreeze()
-            self._frozen = False
+        if not self.busy:
+            self._thaw()
         if not self.busy and self.report_job is None:
             self.poll_timer.stop()
             self._update_actions()
@@ -1261,7 +1266,7 @@ class MainWindow(QtWidgets.QMainWindow):
         if self._shut:
             return
         self._shut = True
-        gc.unfreeze()
+        self._thaw()
         if self._spare is not None:
             self._spare.close()
         self.poll_timer.stop()
