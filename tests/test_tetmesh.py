@@ -195,6 +195,20 @@ def test_boundary_facets_of_two_cells():
     assert not any(set(r) == {1, 2, 3} for r in f.tolist())
 
 
+def test_the_boundary_is_computed_once_per_connectivity_and_read_only():
+    m = BoxGrid(np.zeros(3), 1.0, (2, 2, 2)).mesh
+    moved = m.with_points(2.0 * m.points)
+    assert moved.boundary_facets() is m.boundary_facets()  # a fit asks on every stage's mesh
+    assert moved.boundary_vertices() is m.boundary_vertices()
+    for a in (m.boundary_facets(), m.boundary_vertices()):
+        with pytest.raises(ValueError, match="read-only"):
+            a[0] = 0
+    # Other connectivity, other boundary: one cell of the grid alone has four facets.
+    one = TetMesh(m.points, m.tets[:1])
+    assert len(one.boundary_facets()) == 4
+    assert len(m.boundary_facets()) == 4 * 3 * 4
+
+
 def test_cell_diameter_is_longest_edge():
     assert cell_diameters(REGULAR, ONE) == pytest.approx([2 * np.sqrt(2)])
     assert cell_diameters(CORNER, ONE) == pytest.approx([np.sqrt(2)])

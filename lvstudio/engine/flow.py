@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 
+from ._arrays import frozen
 from .extension import Extension
 from .params import FlowParams
 from .tetmesh import TetMesh, mean_ratio
@@ -59,7 +60,11 @@ class BoundaryTopology:
 
     @classmethod
     def of(cls, mesh: TetMesh) -> BoundaryTopology:
-        facets = mesh.boundary_facets()
+        """``mesh``'s boundary (built once per connectivity: see :meth:`TetMesh.topology`)."""
+        return mesh.topology("boundary", lambda _: cls._build(mesh.boundary_facets()))
+
+    @classmethod
+    def _build(cls, facets: np.ndarray) -> BoundaryTopology:
         vertices, local = np.unique(facets, return_inverse=True)
         local = local.reshape(-1, 3)
         nb = len(vertices)
@@ -71,7 +76,7 @@ class BoundaryTopology:
         ).tocsr()
         deg = np.asarray(adj.sum(axis=1)).ravel()
         umbrella = sp.diags(1.0 / deg) @ adj
-        return cls(vertices, facets, local, umbrella.tocsr())
+        return cls(frozen(vertices), facets, frozen(local), umbrella.tocsr())
 
     def normals(self, xb: np.ndarray) -> np.ndarray:
         """(nb, 3) unit area-weighted vertex normals of the boundary at positions ``xb``."""

@@ -34,7 +34,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from .surface import vertex_normals
-from .tetmesh import TetMesh, boundary_facets, signed_volumes, unique_edges, unique_rows
+from .tetmesh import TetMesh, signed_volumes, unique_edges, unique_rows
 from .tolerances import TOL
 
 log = logging.getLogger(__name__)
@@ -325,7 +325,7 @@ def _local(
 def _optimise(mesh, free, iterations, project, untangling: bool, power=1.0) -> TetMesh:
     tets = mesh.tets
     free = _free_mask(mesh, free)
-    facets = boundary_facets(tets) if project is not None else np.zeros((0, 3), dtype=np.int64)
+    facets = mesh.boundary_facets() if project is not None else np.zeros((0, 3), dtype=np.int64)
     on_boundary = np.zeros(mesh.n_points, dtype=bool)
     on_boundary[facets.ravel()] = True
     scale = np.abs(mesh.signed_volumes).mean() * 6.0 if mesh.n_tets else 0.0

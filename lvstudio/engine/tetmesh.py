@@ -7,7 +7,9 @@ All functions are vectorised over cells. Shapes follow one layout: ``points (n, 
 from __future__ import annotations
 
 import itertools
-from dataclasses import dataclass, replace
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 
@@ -29,6 +31,9 @@ class TetMesh:
 
     points: np.ndarray
     tets: np.ndarray
+    #: What depends on the connectivity only (the boundary), computed once and shared by
+    #: every :meth:`with_points` copy: a fit asks for it on every stage's mesh.
+    _topology: dict = field(default_factory=dict, init=False, repr=False)
 
     def __post_init__(self):
         pts = as_points(self.points)
@@ -37,7 +42,9 @@ class TetMesh:
 
     def with_points(self, points: np.ndarray) -> TetMesh:
         """The same connectivity at new coordinates ``points (n, 3)``."""
-        return replace(self, points=points)
+        out = replace(self, points=points)
+        object.__setattr__(out, "_topology", self._topology)
+        return out
 
     @property
     def n_points(self) -> int:
@@ -68,14 +75,21 @@ class TetMesh:
         """(e, 2) int64: unique edges, each sorted, in lexicographic order."""
         return unique_edges(self.tets)
 
+    def topology(self, key: str, compute: Callable[[np.ndarray], Any]) -> Any:
+        """``compute(tets)``, computed once per connectivity under ``key`` (and shared with
+        every :meth:`with_points` copy); ``compute`` must not depend on the points."""
+        if key not in self._topology:
+            self._topology[key] = compute(self.tets)
+        return self._topology[key]
+
     def boundary_facets(self) -> np.ndarray:
-        """(b, 3) int64: the faces that belong to one cell only, ordered so that their
-        normal (right-hand rule) points out of that cell."""
-        return boundary_facets(self.tets)
+        """(b, 3) int64 (read-only): the faces that belong to one cell only, ordered so that
+        their normal (right-hand rule) points out of that cell."""
+        return self.topology("facets", boundary_facets)
 
     def boundary_vertices(self) -> np.ndarray:
-        """(nb,) int64: sorted indices of the vertices on the boundary."""
-        return np.unique(self.boundary_facets())
+        """(nb,) int64 (read-only): sorted indices of the vertices on the boundary."""
+        return self.topology("vertices", lambda _: frozen(np.unique(self.boundary_facets())))
 
     def quality(self) -> np.ndarray:
         """(m,) float64: signed mean-ratio quality, see :func:`mean_ratio`."""
