@@ -14,7 +14,6 @@ selections up to :data:`IN_PROCESS_MAX_FACES` faces (measured ~0.1 s for the CT 
 
 from __future__ import annotations
 
-import os
 import time
 from collections.abc import Generator
 from dataclasses import dataclass
@@ -30,9 +29,6 @@ from lvstudio.engine.params import FitParams
 from lvstudio.engine.surface import Surface
 from lvstudio.engine.topology import SurfaceReport, surface_report
 
-#: Niceness the GUI's fit workers add to themselves: the window, which must answer within a
-#: frame, gets the CPU first when both want it; the fit only waits while the GUI draws.
-WORKER_NICENESS = 10
 #: Selections up to this many faces get their report and caps in the GUI process (~0.15 s);
 #: bigger ones in a worker (:func:`selection_report_file`).
 IN_PROCESS_MAX_FACES = 20_000
@@ -64,7 +60,6 @@ def fit_frame(path: str, faces: str, params: FitParams) -> Generator[Event, None
     from lvstudio.api import load_target
     from lvstudio.engine.pipeline import fit_events
 
-    os.nice(WORKER_NICENESS)
     target = load_target(path, faces=faces)
     yield target_event(target)
     # As lvstudio.api.fit: one BLAS thread, so that the result repeats bit for bit.

@@ -66,6 +66,7 @@ def fitted(lv_app, tmp_path_factory):
     last = [time.perf_counter()]
 
     frozen: list[int] = []
+    nice: list[int] = []
 
     def probe():
         now = time.perf_counter()
@@ -74,6 +75,9 @@ def fitted(lv_app, tmp_path_factory):
 
     def changed(aspects):
         steps_seen.append(len(w.run.history))
+        pid = getattr(w.fit_job, "pid", None)
+        if pid is not None and w.run.stage and not nice:
+            nice.append(os.getpriority(os.PRIO_PROCESS, pid) - os.getpriority(os.PRIO_PROCESS, 0))
         # Once: gc.get_freeze_count walks every frozen object (10-40 ms), the test's own
         # time, which the probe does not count against the window.
         if w.busy and not frozen:
@@ -103,6 +107,7 @@ def fitted(lv_app, tmp_path_factory):
         steps_seen=steps_seen,
         frozen=frozen,
         frozen_after=gc.get_freeze_count(),
+        nice=nice,
     )
     w.shutdown()
     w.close()
@@ -191,6 +196,14 @@ def test_a_run_keeps_the_objects_older_than_it_out_of_the_garbage_collector(fitt
     # What keeps full collections (120-180 ms in a long session) from stalling the timers.
     assert min(fitted.frozen) > 10_000
     assert fitted.frozen_after == 0
+
+
+def test_the_fit_worker_runs_at_the_runner_s_niceness_once(fitted):
+    # The window gets the CPU first, but the fit is not pushed to the very bottom either: it
+    # was niced twice (at spawn and again in the job: 10 + 10, capped at 19).
+    from lvstudio.gui.runner import WORKER_NICE
+
+    assert fitted.nice == [WORKER_NICE]
 
 
 def test_export_writes_what_the_cli_writes_for_the_same_parameters(fitted, tmp_path):
