@@ -232,6 +232,24 @@ def test_signed_distance_is_negative_inside(flip):
     np.testing.assert_allclose(np.abs(r.distance), SurfaceDistance(s).query(x).distance)
 
 
+def test_normals_are_the_face_s_inside_faces_and_one_pseudo_normal_on_edges():
+    cube = trimesh.creation.box()  # unit cube centred at 0, outward faces split in two
+    s = Surface(cube.vertices, cube.faces)
+    d = SurfaceDistance(s)
+    # Off the middle of the +x face: the face normal.
+    np.testing.assert_allclose(d.normals(np.array([[0.7, 0.1, 0.2]])), [[1.0, 0.0, 0.0]])
+    # Equally near the +x and +y faces (their edge is the nearest point): the edge's
+    # pseudo-normal, the same at both scales, however round-off breaks the tie.
+    x = np.array([[0.6, 0.6, 0.1]])
+    edge = np.array([[1.0, 1.0, 0.0]]) / np.sqrt(2.0)
+    np.testing.assert_allclose(d.normals(x), edge, atol=1e-12)
+    big = SurfaceDistance(Surface(1000.0 * cube.vertices, cube.faces))
+    np.testing.assert_allclose(big.normals(1000.0 * x), edge, atol=1e-12)
+    # Off a corner: the angle-weighted vertex normal, along the diagonal.
+    c = d.normals(np.array([[0.7, 0.7, 0.7]]))
+    np.testing.assert_allclose(c, np.ones((1, 3)) / np.sqrt(3.0), atol=1e-12)
+
+
 def test_signed_distance_needs_a_closed_surface():
     s = ellipsoid(2)
     open_surface = Surface(s.points, s.faces[1:], path="lv.off")

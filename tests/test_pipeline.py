@@ -98,10 +98,10 @@ def test_no_boundary_facet_is_folded_against_the_target(request, name):
     # optimisation unfold them.
     rec = request.getfixturevalue(name)
     res, surf = rec.result, rec.target.surface
-    near = SurfaceDistance(surf).query(res.mesh.points[res.facets].mean(axis=1)).face
-    dots = np.einsum(
-        "ij,ij->i", facet_normals(res.mesh.points, res.facets), surf.face_normals[near]
-    )
+    # The target's normal at the point nearest each facet's centre; where that point is on an
+    # edge (a crease the facet bridges), the edge's pseudo-normal, not either face's.
+    n = SurfaceDistance(surf).normals(res.mesh.points[res.facets].mean(axis=1))
+    dots = np.einsum("ij,ij->i", facet_normals(res.mesh.points, res.facets), n)
     assert (dots > 0).all(), f"{int((dots <= 0).sum())} facets face against the target"
 
 

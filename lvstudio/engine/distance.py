@@ -432,8 +432,23 @@ class SurfaceDistance:
             np.add.at(vert_n, faces[:, i], angle[:, None] * fn)
         return fn, edge_n, inv.reshape(-1, 3), vert_n
 
-    def _sign(self, x, closest, face, bary) -> np.ndarray:
-        """(q,) +1 outside, -1 inside, from the pseudo-normal of the nearest feature."""
+    def normals(self, x: np.ndarray) -> np.ndarray:
+        """(q, 3) the surface's unit normal at the points nearest ``x (q, 3)``: the face's own
+        inside a face, the angle-weighted pseudo-normal of the edge or vertex a nearest point
+        lies on (closed surfaces only, as for signed queries). A point equally near two faces
+        -- the nearest point on their edge -- so gets one normal, not the normal of whichever
+        face round-off reports."""
+        res = self.query(x)
+        tri = self.surface.triangles[res.face].transpose(1, 2, 0)
+        xt = np.ascontiguousarray(np.asarray(x, dtype=np.float64).reshape(-1, 3).T)
+        _, _, bary = _closest(xt, tri[0], tri[1], tri[2])
+        face = res.face
+        n = self._feature_normals(face, bary.T)
+        return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+
+    def _feature_normals(self, face, bary) -> np.ndarray:
+        """(q, 3) the (unnormalised) pseudo-normal of the nearest feature: face ``face (q,)``
+        itself, or the edge or vertex of it that barycentric ``bary (q, 3)`` lie on."""
         fn, edge_n, face_edge, vert_n = self._pseudo_normals
         on = bary > TOL.barycentric  # the corners the nearest feature involves
         k = on.sum(axis=1)
@@ -442,6 +457,10 @@ class SurfaceDistance:
         n[edge] = edge_n[face_edge[face[edge], np.argmin(on[edge], axis=1)]]
         vert = k == 1
         n[vert] = vert_n[self.surface.faces[face[vert], np.argmax(on[vert], axis=1)]]
+        return n
+
+    def _sign(self, x, closest, face, bary) -> np.ndarray:
+        """(q,) +1 outside, -1 inside, from the pseudo-normal of the nearest feature."""
         outward = 1.0 if self.surface.signed_volume >= 0 else -1.0
-        side = outward * np.einsum("ij,ij->i", x - closest, n)
+        side = outward * np.einsum("ij,ij->i", x - closest, self._feature_normals(face, bary))
         return np.where(side < 0, -1.0, 1.0)
