@@ -44,9 +44,10 @@ PARALLEL_FITS = 2
 #: How often the coordinating thread of a batch checks for a cancel request, seconds.
 CANCEL_CHECK_S = 0.1
 
-#: Niceness added to the GUI's fit workers: with fewer cores than busy processes the
-#: interface, not the fit, gets the CPU first (the fit loses little: it yields only then).
-WORKER_NICE = 10
+#: Niceness added to the GUI's fit workers, the lowest priority there is: with fewer cores
+#: than busy processes the interface -- whose 3D renders take up to ~70 ms of software GL
+#: here -- gets the CPU first (the fit loses little: it yields only then).
+WORKER_NICE = 19
 #: What a spare fit worker imports while it waits (Qt-free: see lvstudio.gui.jobs).
 FIT_PRELOAD = ("lvstudio.gui.jobs",)
 

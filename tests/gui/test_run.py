@@ -198,12 +198,33 @@ def test_a_run_keeps_the_objects_older_than_it_out_of_the_garbage_collector(fitt
     assert fitted.frozen_after == 0
 
 
-def test_the_fit_worker_runs_at_the_runner_s_niceness_once(fitted):
-    # The window gets the CPU first, but the fit is not pushed to the very bottom either: it
-    # was niced twice (at spawn and again in the job: 10 + 10, capped at 19).
+def test_the_fit_worker_runs_at_the_runner_s_niceness(fitted):
     from lvstudio.gui.runner import WORKER_NICE
 
     assert fitted.nice == [WORKER_NICE]
+
+
+def test_the_fit_job_leaves_the_worker_s_priority_to_the_runner():
+    # One place sets it (the runner, at spawn): the job used to nice itself by 10 more.
+    from lvstudio.engine.params import FitParams
+    from lvstudio.workers import messages
+    from lvstudio.workers.process import start_worker
+
+    kwargs = {
+        "path": str(CT),
+        "faces": LV,
+        "params": FitParams().with_overrides({"template": "3.8k"}),
+    }
+    h = start_worker("lvstudio.gui.jobs:fit_frame", kwargs)
+    try:
+        msg = h.poll(30.0)
+        while isinstance(msg, messages.Started):  # the job's first event comes after
+            msg = h.poll(30.0)
+        assert isinstance(msg, messages.Stage), msg
+        nice = os.getpriority(os.PRIO_PROCESS, h.pid) - os.getpriority(os.PRIO_PROCESS, 0)
+    finally:
+        h.cancel()
+    assert nice == 0
 
 
 def test_export_writes_what_the_cli_writes_for_the_same_parameters(fitted, tmp_path):
