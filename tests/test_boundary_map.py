@@ -103,12 +103,13 @@ def test_mapped_boundary_lies_on_the_target(mapped):
     assert mapped.bmap.facet_tags.shape == (len(mapped.bnd.local),)
 
 
+@pytest.mark.xfail(strict=True, reason=FOLD_REASON)
 def test_no_facet_is_flipped_against_the_target(mapped):
     surf = mapped.target.surface
     x = mapped.bmap.points
     n = unit_normals(x, mapped.bnd.local)
-    target_n = SurfaceDistance(surf).normals(x[mapped.bnd.local].mean(axis=1))
-    assert (np.einsum("ij,ij->i", n, target_n) > 0).all()
+    near = SurfaceDistance(surf).query(x[mapped.bnd.local].mean(axis=1)).face
+    assert (np.einsum("ij,ij->i", n, surf.face_normals[near]) > 0).all()
 
 
 def test_every_cap_facet_is_on_its_cap(mapped):

@@ -36,7 +36,6 @@ from .flow import BoundaryTopology
 from .optimize import relax_on_surface
 from .sphere_map import (
     SphereLocator,
-    adjacency,
     equalise_areas,
     induced_embedding,
     map_to_target,
@@ -78,14 +77,6 @@ class BoundaryMap:
     #: (nb,) bool, vertices on strongly curved parts of the target (grooves, ridges), where
     #: sliding would carry them off the feature they were placed to cover
     pinned: np.ndarray | None = None
-    #: (nb,) bool, what the repairs may not move: the rims and the apex landmark
-    held: np.ndarray | None = None
-
-    def unflip(self, xb: np.ndarray, faces: np.ndarray, offset: float = 0.0):
-        """``(xb, left)``: boundary positions ``xb (nb, 3)`` (facets ``faces``, boundary
-        numbering) with the facets that face against the target repaired (:func:`_unflip`;
-        moved vertices kept ``offset`` off the target), and how many still do."""
-        return _unflip(xb, faces, self.region, self.held, self.parts, offset)
 
     def sliding(self, boundary_vertices: np.ndarray, n_points: int, offset: float = 0.0):
         """``(slide (n_points,) bool, projector)``: the boundary vertices that may slide
@@ -286,11 +277,9 @@ def map_boundary(
         x[sel] = parts.project(k)(x[sel])
     info["pulled_into_region"] = int(wrong.sum())
     if relax:
-        mapped = x
         for k in np.unique(region):
             mine = (region == k) & ~rim
             x = relax_on_surface(x, bnd.local, parts.project(k), iterations=relax, fixed=~mine)
-        x = _undo_turned_over(x, mapped, bnd.local, parts)
     apex = _apex_vertex(x, target, region, rim)
     held = rim.copy()  # what the coverage pulls may not move: the rims and the apex landmark
     if apex is not None:
@@ -304,7 +293,7 @@ def map_boundary(
         pinned[apex[0]] = True
         info["apex"] = surf.points[apex[1]].tolist()
     info["pinned"] = int(pinned.sum())
-    return BoundaryMap(x, region, rim, facet_region.astype(np.int32), info, parts, pinned, held)
+    return BoundaryMap(x, region, rim, facet_region.astype(np.int32), info, parts, pinned)
 
 
 def face_bend(surface: Surface) -> np.ndarray:
@@ -364,7 +353,6 @@ def _cover(x, faces, region, held, target: Target, parts: _Regions, rounds: int)
     probe = probe[:: max(1, len(probe) // (4 * len(x)))]
     gaps = []
     mesh = None
-    start = x
     for _ in range(rounds):
         # The pulls move vertices by less than an edge: refit the mesh's hierarchy.
         mesh = SurfaceDistance(Surface(x, faces)) if mesh is None else mesh.moved(x)
@@ -390,79 +378,7 @@ def _cover(x, faces, region, held, target: Target, parts: _Regions, rounds: int)
         undo[faces[bad].ravel()] = True
         trial[undo] = x[undo]
         x = trial
-    return _undo_turned_over(x, start, faces, parts), gaps
-
-
-def _undo_turned_over(x, before, faces, parts: _Regions) -> np.ndarray:
-    """``x`` with the pulls undone (back to ``before``) around the facets they turned against
-    the target (their normal against the target's nearest their centre).
-
-    Each round's guard sees one small turn; next to a rim at 90 degrees many of them added up
-    to facets turned over, and the interior extension then folds the cells behind them in
-    every increment. Undoing a vertex turns its other facets too, so this repeats.
-    """
-    normals = parts.target.surface.face_normals
-
-    def against(p):
-        near = parts.whole.query(p[faces].mean(axis=1)).face
-        return np.einsum("ij,ij->i", _normals(p, faces), normals[near]) <= 0.0
-
-    was = against(before)
-    x = x.copy()
-    while True:
-        v = faces[against(x) & ~was].ravel()
-        v = v[(x[v] != before[v]).any(axis=1)]
-        if not len(v):
-            return x
-        x[v] = before[v]
-
-
-def _against(x, faces, parts: _Regions) -> np.ndarray:
-    """(b,) facets whose normal is against the target's at the point nearest their centre
-    (:meth:`SurfaceDistance.normals`: well defined where that point is on an edge)."""
-    return (
-        np.einsum("ij,ij->i", _normals(x, faces), parts.whole.normals(x[faces].mean(axis=1))) <= 0
-    )
-
-
-def _unflip(x, faces, region, held, parts: _Regions, offset: float = 0.0, rounds: int = 20):
-    """Repair the facets that face against the target (:func:`_against`).
-
-    Their free (not ``held``) vertices move to the mean of their neighbours, projected onto
-    their own region (``offset`` off it), the moved set grown by one ring every few rounds
-    that leave flips (:func:`untangle_on_sphere`'s scheme, on the target). Where a crease of
-    the target is finer than the template's edges (the phantom's aortic lip at 3.8k), the
-    map's own output and the volume-matching offset can each leave a facet bridging it the
-    wrong way. Returns the positions and the number of facets still against it.
-    """
-    bad = _against(x, faces, parts)
-    best = (int(bad.sum()), x)
-    avg = adjacency(faces, len(x)) if bad.any() else None
-    area = np.zeros(len(x), bool)
-    for rnd in range(rounds if bad.any() else 0):
-        area[faces[bad].ravel()] = True
-        if rnd % 5 == 4:
-            area |= np.asarray(avg.astype(bool) @ area).astype(bool)
-        move = np.flatnonzero(area & ~held)
-        x = x.copy()
-        x[move] = avg[move] @ x
-        for k in np.unique(region[move]):
-            sel = move[region[move] == k]
-            x[sel] = parts.project(k, offset)(x[sel])
-        bad = _against(x, faces, parts)
-        if bad.sum() < best[0]:
-            best = (int(bad.sum()), x)
-        if not bad.any():
-            break
-    # Where smoothing cannot turn them (facets held by two rims), what it moved on the way
-    # would only cost coverage: the fewest flips seen, the input if never fewer.
-    return best[1], best[0]
-
-
-def _normals(x, faces) -> np.ndarray:
-    """(b, 3) unit normals of the facets ``faces`` at ``x``."""
-    t = x[faces]
-    return unit(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]))
+    return x, gaps
 
 
 def _facet_quality(x, faces) -> np.ndarray:

@@ -69,8 +69,6 @@ _WORST_POWER = 8.0
 #: ... for at most this many rounds, and stops when a round raises the minimum by less.
 _WORST_ROUNDS = 8
 _WORST_GAIN = 1e-3
-#: In that pass the boundary vertices of cells below this quality slide, pinned ones too.
-_RELEASE_BELOW = 0.2
 
 
 @dataclass
@@ -231,8 +229,6 @@ def _default_events(target: Target, params: FitParams, given: TetMesh | None):
         offset = 0.0
         if params.snap.enabled and params.snap.volume_match:
             xb, offset = bnd.match_volume(xb, target.volume)
-            if bmap is not None:  # the offset can turn a facet that bridges a fine crease
-                xb, _ = bmap.unflip(xb, bnd.local, offset)
         # The interior is solved once more from the undeformed template with the final
         # boundary displacement: the quality the flow lost along the way need not stay.
         points, ext_info = extend_snap(fine, bnd.vertices, xb, params)
@@ -347,13 +343,6 @@ def optimise(mesh: TetMesh, params: FitParams, slide=None) -> TetMesh:
             mesh = smooth_quality(mesh, free, params.smooth.iterations, project=project)
         q = mean_ratio(mesh.points, mesh.tets)
     if params.smooth.iterations and (q > 0).all():
-        if slide is not None:
-            # The boundary vertices of the very worst cells slide too, pinned ones included:
-            # where a crease of the target is finer than the template (the phantom's aortic
-            # lip at 3.8k), the worst cells have only pinned vertices to move.
-            poorest = np.zeros(mesh.n_points, dtype=bool)
-            poorest[mesh.tets[q < _RELEASE_BELOW].ravel()] = True
-            free = free | (poorest & np.isin(np.arange(mesh.n_points), bnd_v))
         mesh = _raise_minimum(mesh, q, free, project, params.smooth.iterations)
     return mesh
 
