@@ -353,6 +353,16 @@ class SurfaceDistance:
             pseudo-normals at the nearest face, edge or vertex); raises :class:`InputError` for
             a surface that is not closed.
         """
+        xt, face, closest, sq, bary, exact = self._nearest(x, band)
+        dist = np.sqrt(sq)
+        closest = np.ascontiguousarray(closest.T)
+        if signed:
+            dist = dist * self._sign(xt.T, closest, face, bary.T)
+        return DistanceResult(dist, closest, face, exact)
+
+    def _nearest(self, x: np.ndarray, band: float | None):
+        """``(xt (3, q), face (q,), closest (3, q), squared distance (q,), barycentric
+        (3, q), exact (q,))`` of the points ``x (q, 3)``."""
         xt = np.ascontiguousarray(np.asarray(x, dtype=np.float64).reshape(-1, 3).T)
         q = xt.shape[1]
         prim = np.zeros(q, dtype=np.int64)
@@ -363,11 +373,7 @@ class SurfaceDistance:
         face = self._parent[prim]
         tri = self.surface.triangles[face].transpose(1, 2, 0)
         closest, sq, bary = _closest(xt, tri[0], tri[1], tri[2])
-        dist = np.sqrt(sq)
-        closest = np.ascontiguousarray(closest.T)
-        if signed:
-            dist = dist * self._sign(xt.T, closest, face, bary.T)
-        return DistanceResult(dist, closest, face, exact)
+        return xt, face, closest, sq, bary, exact
 
     def _search(self, x: np.ndarray, band: float | None) -> tuple[np.ndarray, np.ndarray]:
         """The nearest primitive ``(q,)`` of each point ``x (3, q)`` and whether it is exact."""
@@ -438,11 +444,7 @@ class SurfaceDistance:
         lies on (closed surfaces only, as for signed queries). A point equally near two faces
         -- the nearest point on their edge -- so gets one normal, not the normal of whichever
         face round-off reports."""
-        res = self.query(x)
-        tri = self.surface.triangles[res.face].transpose(1, 2, 0)
-        xt = np.ascontiguousarray(np.asarray(x, dtype=np.float64).reshape(-1, 3).T)
-        _, _, bary = _closest(xt, tri[0], tri[1], tri[2])
-        face = res.face
+        _, face, _, _, bary, _ = self._nearest(x, None)
         n = self._feature_normals(face, bary.T)
         return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
 
