@@ -20,20 +20,6 @@ from lvstudio.engine.placement import apply_map, mesh_moments, placing_map
 from lvstudio.engine.sphere_map import orientation, untangle_on_sphere
 from lvstudio.engine.surface import WALL
 
-FOLD_REASON = (
-    "on the phantom frame, template facets next to the aortic rim and across the narrow wall "
-    "strip between the mitral and aortic orifices (where the caps meet the wall at ~90 deg) "
-    "face up to 120 deg away from the target's normal: 2-4 facets in map_boundary's output "
-    "at 3.8k (already in map_to_target's image, before relaxation; _cover adds 1-2), 6 at "
-    "27.6k with the placed proxy (the final optimisation, its rim vertices sliding along the "
-    "rims, unfolds them: test_pipeline checks the final meshes). At 3.8k five facets even "
-    "have vertices on both rims (the strip is narrower than an edge). Proposed fix "
-    "(boundary_map.map_boundary, after _cover): repair "
-    "facets with n . n_target <= 0 by moving their non-rim vertices to the projected mean of "
-    "their neighbours on their region (untangle_on_sphere's scheme, on the target), and keep "
-    "a wall vertex between two rims' paths in _rim_path"
-)
-
 
 @dataclass
 class Mapped:
@@ -103,13 +89,21 @@ def test_mapped_boundary_lies_on_the_target(mapped):
     assert mapped.bmap.facet_tags.shape == (len(mapped.bnd.local),)
 
 
-@pytest.mark.xfail(strict=True, reason=FOLD_REASON)
 def test_no_facet_is_flipped_against_the_target(mapped):
     surf = mapped.target.surface
     x = mapped.bmap.points
     n = unit_normals(x, mapped.bnd.local)
-    near = SurfaceDistance(surf).query(x[mapped.bnd.local].mean(axis=1)).face
-    assert (np.einsum("ij,ij->i", n, surf.face_normals[near]) > 0).all()
+    target_n = SurfaceDistance(surf).normals(x[mapped.bnd.local].mean(axis=1))
+    assert (np.einsum("ij,ij->i", n, target_n) > 0).all()
+
+
+def test_no_facet_is_squeezed_onto_a_rim(mapped):
+    # The tangential relaxation used to slide wall vertices onto the rim between two rim
+    # vertices at 3.8k: facets of mean ratio 0.003, the worst cells' facets in the fit.
+    t = mapped.bmap.points[mapped.bnd.local]
+    e = np.linalg.norm(t - np.roll(t, 1, axis=1), axis=2)
+    area = 0.5 * np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1)
+    assert (4.0 * np.sqrt(3.0) * area / (e**2).sum(axis=1)).min() >= 0.1
 
 
 def test_every_cap_facet_is_on_its_cap(mapped):

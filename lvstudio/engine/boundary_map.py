@@ -277,9 +277,11 @@ def map_boundary(
         x[sel] = parts.project(k)(x[sel])
     info["pulled_into_region"] = int(wrong.sum())
     if relax:
+        mapped = x
         for k in np.unique(region):
             mine = (region == k) & ~rim
             x = relax_on_surface(x, bnd.local, parts.project(k), iterations=relax, fixed=~mine)
+        x = _undo_turned_over(x, mapped, bnd.local, parts)
     apex = _apex_vertex(x, target, region, rim)
     held = rim.copy()  # what the coverage pulls may not move: the rims and the apex landmark
     if apex is not None:
@@ -341,7 +343,8 @@ def _cover(x, faces, region, held, target: Target, parts: _Regions, rounds: int)
     Each target vertex farther than a tenth of a mean edge from the mesh attracts its nearest
     movable mesh vertex (``held`` ones -- rims, landmarks -- stay); attracted vertices move halfway,
     along the target (re-projected onto their own region), unless the move would turn a
-    facet against its neighbours'. Returns the positions and the largest gap per round.
+    facet against its neighbours' or, in that round, against the target
+    (:func:`_undo_turned_over`). Returns the positions and the largest gap per round.
     """
     surf = target.surface
     h = float(np.linalg.norm(x[faces] - np.roll(x[faces], 1, axis=1), axis=2).mean())
@@ -377,8 +380,48 @@ def _cover(x, faces, region, held, target: Target, parts: _Regions, rounds: int)
         undo = np.zeros(len(x), bool)
         undo[faces[bad].ravel()] = True
         trial[undo] = x[undo]
-        x = trial
+        x = _undo_turned_over(trial, x, faces, parts)
     return x, gaps
+
+
+def _undo_turned_over(x, before, faces, parts: _Regions) -> np.ndarray:
+    """``x`` with the moves from ``before`` undone around the facets they turned against the
+    target (:func:`_against`) or left poorer than ``_COVER_QUALITY`` (and than before); only
+    facets with a moved vertex are looked at.
+
+    Next to a rim at 90 degrees the coverage pulls, each turning a facet a little, turned
+    facets over, and the interior extension then crawled through every increment to fold the
+    cells behind them; the tangential relaxation slid wall vertices onto the rim between two
+    rim vertices (facets of mean ratio 0.003 at 3.8k). Undoing a vertex turns or squeezes its
+    other facets too, so this repeats.
+    """
+    x = x.copy()
+    moved = (x != before).any(axis=1)
+    t = np.flatnonzero(moved[faces].any(axis=1))
+    was = _against(before, faces[t], parts)
+    floor = np.minimum(_facet_quality(before, faces[t]), _COVER_QUALITY)
+    while len(t):
+        harmed = (_against(x, faces[t], parts) & ~was) | (_facet_quality(x, faces[t]) < floor)
+        v = faces[t[harmed]].ravel()
+        v = v[(x[v] != before[v]).any(axis=1)]
+        if not len(v):
+            break
+        x[v] = before[v]
+    return x
+
+
+def _against(x, faces, parts: _Regions) -> np.ndarray:
+    """(b,) facets whose normal is against the target's at the point nearest their centre
+    (:meth:`SurfaceDistance.normals`: well defined where that point is on an edge)."""
+    return (
+        np.einsum("ij,ij->i", _normals(x, faces), parts.whole.normals(x[faces].mean(axis=1))) <= 0
+    )
+
+
+def _normals(x, faces) -> np.ndarray:
+    """(b, 3) unit normals of the facets ``faces`` at ``x``."""
+    t = x[faces]
+    return unit(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]))
 
 
 def _facet_quality(x, faces) -> np.ndarray:

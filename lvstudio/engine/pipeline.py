@@ -69,6 +69,8 @@ _WORST_POWER = 8.0
 #: ... for at most this many rounds, and stops when a round raises the minimum by less.
 _WORST_ROUNDS = 8
 _WORST_GAIN = 1e-3
+#: In that pass the boundary vertices of cells below this quality slide, pinned ones too.
+_RELEASE_BELOW = 0.2
 
 
 @dataclass
@@ -343,6 +345,13 @@ def optimise(mesh: TetMesh, params: FitParams, slide=None) -> TetMesh:
             mesh = smooth_quality(mesh, free, params.smooth.iterations, project=project)
         q = mean_ratio(mesh.points, mesh.tets)
     if params.smooth.iterations and (q > 0).all():
+        if slide is not None:
+            # The boundary vertices of the very worst cells slide too, pinned ones included:
+            # where a crease of the target is finer than the template (the phantom's aortic
+            # lip at 3.8k), the worst cells have only pinned vertices to move.
+            poorest = np.zeros(mesh.n_points, dtype=bool)
+            poorest[mesh.tets[q < _RELEASE_BELOW].ravel()] = True
+            free = free | (poorest & np.isin(np.arange(mesh.n_points), bnd_v))
         mesh = _raise_minimum(mesh, q, free, project, params.smooth.iterations)
     return mesh
 
