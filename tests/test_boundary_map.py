@@ -18,7 +18,7 @@ from lvstudio.engine.distance import SurfaceDistance
 from lvstudio.engine.flow import BoundaryTopology
 from lvstudio.engine.placement import apply_map, mesh_moments, placing_map
 from lvstudio.engine.sphere_map import orientation, untangle_on_sphere
-from lvstudio.engine.surface import WALL
+from lvstudio.engine.surface import WALL, Surface
 
 
 @dataclass
@@ -104,6 +104,18 @@ def test_no_facet_is_squeezed_onto_a_rim(mapped):
     e = np.linalg.norm(t - np.roll(t, 1, axis=1), axis=2)
     area = 0.5 * np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1)
     assert (4.0 * np.sqrt(3.0) * area / (e**2).sum(axis=1)).min() >= 0.1
+
+
+def test_the_map_keeps_its_best_coverage_round(mapped):
+    # The largest gap wanders by a few per cent once the template's resolution is reached;
+    # the pulls stop after a few rounds without a new best and keep the best one.
+    surf = mapped.target.surface
+    probe = np.concatenate([surf.points, surf.triangles.mean(axis=1)])
+    assert len(probe) <= 4 * len(mapped.bnd.vertices)  # the pulls probe all of them here
+    gaps = mapped.bmap.info["coverage"]
+    final = SurfaceDistance(Surface(mapped.bmap.points, mapped.bnd.local)).query(probe)
+    assert final.distance.max() == pytest.approx(min(gaps), rel=1e-12)
+    assert min(gaps) < gaps[0]
 
 
 def test_every_cap_facet_is_on_its_cap(mapped):

@@ -8,7 +8,7 @@ import pytest
 import trimesh
 from scipy.optimize import brentq
 
-from lvstudio.engine.distance import SurfaceDistance, closest_point_on_triangles
+from lvstudio.engine.distance import SurfaceDistance, closest_point_on_triangles, distance_within
 from lvstudio.engine.errors import InputError
 from lvstudio.engine.surface import Surface
 
@@ -184,6 +184,25 @@ def test_a_moved_surface_is_measured_exactly_with_the_refitted_hierarchy(amplitu
     np.testing.assert_allclose(r.distance, brute_force(fresh, x), rtol=1e-12, atol=1e-14)
     np.testing.assert_allclose(r.distance, SurfaceDistance(fresh).query(x).distance, rtol=1e-13)
     np.testing.assert_array_equal(refit.surface.points, moved)
+
+
+@pytest.mark.parametrize("slack", [1.0, 1.5, 20.0])
+def test_distance_within_a_bound_is_exact(slack):
+    # Any upper bound of the distance will do (a tight one, a loose one, a very loose one),
+    # next to the ellipsoid and far from it; the face reported holds the nearest point.
+    s = ellipsoid(3)
+    x = mixed_points(s, np.random.default_rng(5), 200)[:-4]  # not the points 1e4 away
+    ref = brute_force(s, x)
+    d, face = distance_within(s.points, s.faces, x, slack * ref + 1e-12)
+    np.testing.assert_allclose(d, ref, rtol=1e-12, atol=1e-14)
+    _, d2 = closest_point_on_triangles(x, s.triangles[face])
+    np.testing.assert_allclose(np.sqrt(d2), ref, rtol=1e-12, atol=1e-14)
+
+
+def test_distance_within_refuses_a_bound_that_reaches_no_face():
+    s = ellipsoid(2)
+    with pytest.raises(ValueError, match="bound"):
+        distance_within(s.points, s.faces, np.array([[30.0, 0, 0]]), np.array([1.0]))
 
 
 def test_band_is_exact_inside_and_an_upper_bound_outside():

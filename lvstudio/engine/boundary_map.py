@@ -31,7 +31,7 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.spatial import cKDTree
 
-from .distance import SurfaceDistance
+from .distance import SurfaceDistance, distance_within
 from .flow import BoundaryTopology
 from .optimize import relax_on_surface
 from .sphere_map import (
@@ -49,6 +49,9 @@ log = logging.getLogger(__name__)
 
 #: A coverage pull is undone where it would leave a facet of mean ratio below this.
 _COVER_QUALITY = 0.25
+#: The coverage pulls stop after this many rounds without a smaller largest gap (it wanders
+#: by a few per cent once the template's resolution is reached) and keep the best round.
+_COVER_PATIENCE = 5
 #: Boundary vertices on target faces bent more than this stay put during quality optimisation.
 _PIN_BEND = np.radians(15.0)
 #: Weight of the distance to the rim curve in the rim paths' edge costs (per edge length^2).
@@ -355,14 +358,25 @@ def _cover(x, faces, region, held, target: Target, parts: _Regions, rounds: int)
     probe = np.concatenate([surf.points, surf.triangles.mean(axis=1)])
     probe = probe[:: max(1, len(probe) // (4 * len(x)))]
     gaps = []
-    mesh = None
+    back = SurfaceDistance(Surface(x, faces)).query(probe)
+    gap, face = back.distance, back.face
+    best, stalled, last = (np.inf, x), 0, x
     for _ in range(rounds):
-        # The pulls move vertices by less than an edge: refit the mesh's hierarchy.
-        mesh = SurfaceDistance(Surface(x, faces)) if mesh is None else mesh.moved(x)
-        back = mesh.query(probe)
-        gaps.append(float(back.distance.max()))
-        far = np.flatnonzero(back.distance > 0.1 * h)
-        if not len(far):
+        if x is not last:
+            # A probe's distance to its last nearest facet grew by at most that facet's
+            # largest corner move: that bounds where its nearest facet now is, and where the
+            # bound is still covered it is not measured again.
+            gap = gap + np.linalg.norm(x - last, axis=1)[faces[face]].max(axis=1)
+            ask = np.flatnonzero(gap > 0.1 * h)
+            gap, face = gap.copy(), face.copy()
+            gap[ask], face[ask] = distance_within(x, faces, probe[ask], gap[ask])
+        gaps.append(float(gap.max()))
+        if gaps[-1] < best[0]:
+            best, stalled = (gaps[-1], x), 0
+        else:
+            stalled += 1
+        far = np.flatnonzero(gap > 0.1 * h)
+        if not len(far) or stalled >= _COVER_PATIENCE:
             break
         _, near = cKDTree(x[movable]).query(probe[far])
         v = movable[near]
@@ -380,8 +394,8 @@ def _cover(x, faces, region, held, target: Target, parts: _Regions, rounds: int)
         undo = np.zeros(len(x), bool)
         undo[faces[bad].ravel()] = True
         trial[undo] = x[undo]
-        x = _undo_turned_over(trial, x, faces, parts)
-    return x, gaps
+        last, x = x, _undo_turned_over(trial, x, faces, parts)
+    return best[1], gaps
 
 
 def _undo_turned_over(x, before, faces, parts: _Regions) -> np.ndarray:

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
+import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
 from .errors import InputError
@@ -128,6 +129,49 @@ def closest_point_on_triangles(p: np.ndarray, tri: np.ndarray) -> tuple[np.ndarr
     tri = np.asarray(tri, dtype=np.float64).transpose(1, 2, 0)
     closest, sqdist, _ = _closest(p, tri[0], tri[1], tri[2])
     return np.ascontiguousarray(closest.T), sqdist
+
+
+def distance_within(
+    points: np.ndarray, faces: np.ndarray, x: np.ndarray, bound: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Exact distances of ``x (q, 3)`` to the triangle surface ``points (n, 3)``, ``faces
+    (f, 3)``, for points known to lie within ``bound (q,)`` of it; returns ``(distance (q,),
+    face (q,))``, the face where each is reached.
+
+    Only the faces with a corner within ``bound`` plus the longest edge are measured: every
+    corner of the face holding the nearest point is that close. For a few points next to a
+    moving surface this costs less than refitting a :class:`SurfaceDistance`.
+    """
+    tri = points[faces]
+    reach = np.asarray(bound, dtype=np.float64)
+    reach = reach + np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2).max()
+    near = cKDTree(points).query_ball_point(x, reach)
+    count = np.fromiter(map(len, near), dtype=np.int64, count=len(near))
+    hit = sp.csr_matrix(
+        (
+            np.ones(count.sum()),
+            np.concatenate([*near, []]).astype(np.int64),
+            np.r_[0, count.cumsum()],
+        ),
+        shape=(len(x), len(points)),
+    )
+    incident = sp.csr_matrix(
+        (np.ones(faces.size), (faces.ravel(), np.repeat(np.arange(len(faces)), 3))),
+        shape=(len(points), len(faces)),
+    )
+    pairs = (hit @ incident).tocsr()  # (q, f): the candidate faces of each point, by row
+    pairs.sort_indices()
+    row = np.repeat(np.arange(len(x)), np.diff(pairs.indptr))
+    if (np.diff(pairs.indptr) == 0).any():
+        raise ValueError("distance_within: a point is farther from the surface than its bound")
+    t = tri[pairs.indices].transpose(1, 2, 0)
+    _, sq, _ = _closest(np.ascontiguousarray(x[row].T), t[0], t[1], t[2])
+    start = pairs.indptr[:-1]
+    best = np.minimum.reduceat(sq, start)
+    # The first candidate at the minimum, as a search in face order would report it.
+    first = np.flatnonzero(sq == best[row])
+    first = first[np.r_[True, row[first][1:] != row[first][:-1]]]
+    return np.sqrt(best), pairs.indices[first]
 
 
 @dataclass(frozen=True, eq=False)
