@@ -318,6 +318,7 @@ def optimise(mesh: TetMesh, params: FitParams, slide=None) -> TetMesh:
     bnd_v = mesh.boundary_vertices()
     free = np.ones(mesh.n_points, dtype=bool)
     free[bnd_v] = False
+    interior = free.copy()
     project = None
     q = mean_ratio(mesh.points, mesh.tets)
     if slide is not None:
@@ -351,7 +352,7 @@ def optimise(mesh: TetMesh, params: FitParams, slide=None) -> TetMesh:
             # lip at 3.8k), the worst cells have only pinned vertices to move.
             poorest = np.zeros(mesh.n_points, dtype=bool)
             poorest[mesh.tets[q < _RELEASE_BELOW].ravel()] = True
-            free = free | (poorest & np.isin(np.arange(mesh.n_points), bnd_v))
+            free = free | (poorest & ~interior)
         mesh = _raise_minimum(mesh, q, free, project, params.smooth.iterations)
     return mesh
 
