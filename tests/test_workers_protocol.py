@@ -15,7 +15,7 @@ import workers_helpers as wh
 from lvstudio.engine.events import Event
 from lvstudio.workers import messages, shm, transport
 from lvstudio.workers.mailbox import Mailbox
-from lvstudio.workers.process import WorkerError, spawn_worker, start_worker
+from lvstudio.workers.process import KEEP_FREED_MEMORY, WorkerError, spawn_worker, start_worker
 
 pytestmark = pytest.mark.usefixtures("no_orphans_no_leaks")
 
@@ -215,6 +215,15 @@ def test_a_large_result_arrives_intact():
     with start_worker("workers_helpers:big_result") as h:
         res = h.result()
     np.testing.assert_array_equal(res["points"], wh.state(27_600, 1, 7)["points"])
+
+
+def test_a_worker_starts_with_the_allocator_keeping_freed_memory():
+    # Set before the worker's interpreter starts; the consumer's own environment is untouched.
+    names = sorted(KEEP_FREED_MEMORY)
+    before = {k: os.environ.get(k) for k in names}
+    with start_worker("workers_helpers:environment", {"names": names}) as h:
+        assert h.result() == KEEP_FREED_MEMORY
+    assert {k: os.environ.get(k) for k in names} == before
 
 
 def test_a_worker_imports_no_gui_and_nothing_heavy_before_its_job_needs_it():

@@ -94,6 +94,11 @@ def loaded_modules():
     return sorted(sys.modules)
 
 
+def environment(names):
+    """Not a generator: this process's values of the environment variables ``names``."""
+    return {k: os.environ.get(k) for k in names}
+
+
 def plain(x=1):
     """Not a generator: returns a value."""
     return {"x": x, "pid": os.getpid()}

@@ -48,7 +48,6 @@ def worker_main(conn: Connection, opts: dict) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     if opts["nice"]:
         os.nice(opts["nice"])
-    _keep_freed_memory()
     for name in opts["preload"]:
         try:
             importlib.import_module(name)
@@ -60,29 +59,6 @@ def worker_main(conn: Connection, opts: dict) -> None:
         os._exit(0)
     writer = shm.SegmentWriter(opts["token"]) if opts["shm"] and shm.available() else None
     _Worker(conn, writer, opts["window"]).run(target, kwargs)
-
-
-def _keep_freed_memory() -> None:
-    """Let glibc keep freed heap memory for reuse instead of returning it to the OS.
-
-    A deformation step allocates and frees the same few megabytes of numpy temporaries every
-    step; with glibc's default (adaptive) thresholds they are often unmapped or trimmed and
-    faulted back in, which costs 5-10 % of a step on a virtual machine and made the engine's
-    time depend on what else the process holds (measured: 34k-73k page faults per run of the
-    streaming test's engine vs 9k with these settings).
-    """
-    import ctypes
-    import sys
-
-    if not sys.platform.startswith("linux"):
-        return
-    try:
-        mallopt = ctypes.CDLL(None).mallopt
-    except (OSError, AttributeError):  # not glibc (musl has no mallopt)
-        return
-    m_trim_threshold, m_mmap_threshold = -1, -3
-    mallopt(m_mmap_threshold, 32 * 2**20)  # glibc's largest: arrays below it come from the heap
-    mallopt(m_trim_threshold, 256 * 2**20)
 
 
 class _Worker:

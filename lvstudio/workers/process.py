@@ -70,6 +70,16 @@ _THREAD_VARS = (
     "VECLIB_MAXIMUM_THREADS",
     "NUMEXPR_NUM_THREADS",
 )
+#: glibc's allocator in a worker keeps freed memory for reuse rather than unmapping or
+#: trimming it. A deformation step allocates and frees the same few megabytes of numpy
+#: temporaries every step; with glibc's adaptive thresholds they were often returned to the
+#: OS and faulted back in, which cost 10-15 % of the engine's time once a consumer held a few
+#: arrays (the slow-consumer test, tonight). Set from the start: the same settings made
+#: with ``mallopt`` once the worker had started did not help.
+KEEP_FREED_MEMORY = {
+    "MALLOC_MMAP_THRESHOLD_": str(32 * 2**20),
+    "MALLOC_TRIM_THRESHOLD_": str(256 * 2**20),
+}
 _env_lock = threading.Lock()
 _swept = False
 
@@ -143,7 +153,7 @@ def spawn_worker(
     proc = ctx.Process(
         target=worker_main, args=(child_conn, opts), name="lvstudio-worker", daemon=True
     )
-    with _thread_env(threads):
+    with _spawn_env(threads):
         proc.start()
     child_conn.close()  # the worker's end lives in the worker only: its death is our EOF
     return Spare(proc, parent_conn, opts)
@@ -193,13 +203,15 @@ class Spare:
 
 
 @contextlib.contextmanager
-def _thread_env(threads: int | None):
-    if threads is None:
-        yield
-        return
+def _spawn_env(threads: int | None):
+    """The environment a worker starts with: :data:`KEEP_FREED_MEMORY`, and ``threads``
+    threads for the numerical libraries (``None``: as this process)."""
+    env = dict(KEEP_FREED_MEMORY)
+    if threads is not None:
+        env |= {k: str(threads) for k in _THREAD_VARS}
     with _env_lock:
-        saved = {k: os.environ.get(k) for k in _THREAD_VARS}
-        os.environ.update({k: str(threads) for k in _THREAD_VARS})
+        saved = {k: os.environ.get(k) for k in env}
+        os.environ.update(env)
         try:
             yield
         finally:
