@@ -367,8 +367,7 @@ def _cover(x, faces, region, held, target: Target, parts: _Regions, rounds: int)
             # largest corner move: that bounds where its nearest facet now is, and where the
             # bound is still covered it is not measured again.
             gap = gap + np.linalg.norm(x - last, axis=1)[faces[face]].max(axis=1)
-            ask = np.flatnonzero(gap > 0.1 * h)
-            gap, face = gap.copy(), face.copy()
+            ask = np.flatnonzero(gap > 0.1 * h)  # ``gap`` is a new array; ``face`` ours alone
             gap[ask], face[ask] = distance_within(x, faces, probe[ask], gap[ask])
         gaps.append(float(gap.max()))
         if gaps[-1] < best[0]:
@@ -448,12 +447,7 @@ def _facet_quality(x, faces) -> np.ndarray:
 
 def _folded(x, faces, before) -> np.ndarray:
     """(b,) facets whose normal turned by more than 60 degrees from ``before``."""
-
-    def normals(p):
-        t = p[faces]
-        return unit(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]))
-
-    return np.einsum("ij,ij->i", normals(x), normals(before)) < 0.8
+    return np.einsum("ij,ij->i", _normals(x, faces), _normals(before, faces)) < 0.8
 
 
 def _edges(bnd: BoundaryTopology) -> np.ndarray:
