@@ -14,6 +14,7 @@ from lvstudio.engine.boundary_map import (
     sliding_by_tags,
     template_sphere,
 )
+from lvstudio.engine.capping import triangle_quality
 from lvstudio.engine.distance import SurfaceDistance
 from lvstudio.engine.flow import BoundaryTopology
 from lvstudio.engine.placement import apply_map, mesh_moments, placing_map
@@ -100,10 +101,7 @@ def test_no_facet_is_flipped_against_the_target(mapped):
 def test_no_facet_is_squeezed_onto_a_rim(mapped):
     # The tangential relaxation used to slide wall vertices onto the rim between two rim
     # vertices at 3.8k: facets of mean ratio 0.003, the worst cells' facets in the fit.
-    t = mapped.bmap.points[mapped.bnd.local]
-    e = np.linalg.norm(t - np.roll(t, 1, axis=1), axis=2)
-    area = 0.5 * np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1)
-    assert (4.0 * np.sqrt(3.0) * area / (e**2).sum(axis=1)).min() >= 0.1
+    assert triangle_quality(mapped.bmap.points[mapped.bnd.local]).min() >= 0.1
 
 
 def test_the_map_keeps_its_best_coverage_round(mapped):

@@ -31,6 +31,7 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.spatial import cKDTree
 
+from .capping import triangle_quality
 from .distance import SurfaceDistance, distance_within
 from .flow import BoundaryTopology
 from .optimize import relax_on_surface
@@ -389,7 +390,7 @@ def _cover(x, faces, region, held, target: Target, parts: _Regions, rounds: int)
         for k in np.unique(region[moved]):
             sel = moved[region[moved] == k]
             trial[sel] = parts.project(k)(trial[sel])
-        bad = _folded(trial, faces, x) | (_facet_quality(trial, faces) < _COVER_QUALITY)
+        bad = _folded(trial, faces, x) | (triangle_quality(trial[faces]) < _COVER_QUALITY)
         undo = np.zeros(len(x), bool)
         undo[faces[bad].ravel()] = True
         trial[undo] = x[undo]
@@ -412,9 +413,9 @@ def _undo_turned_over(x, before, faces, parts: _Regions) -> np.ndarray:
     moved = (x != before).any(axis=1)
     t = np.flatnonzero(moved[faces].any(axis=1))
     was = _against(before, faces[t], parts)
-    floor = np.minimum(_facet_quality(before, faces[t]), _COVER_QUALITY)
+    floor = np.minimum(triangle_quality(before[faces[t]]), _COVER_QUALITY)
     while len(t):
-        harmed = (_against(x, faces[t], parts) & ~was) | (_facet_quality(x, faces[t]) < floor)
+        harmed = (_against(x, faces[t], parts) & ~was) | (triangle_quality(x[faces[t]]) < floor)
         v = faces[t[harmed]].ravel()
         v = v[(x[v] != before[v]).any(axis=1)]
         if not len(v):
@@ -435,14 +436,6 @@ def _normals(x, faces) -> np.ndarray:
     """(b, 3) unit normals of the facets ``faces`` at ``x``."""
     t = x[faces]
     return unit(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]))
-
-
-def _facet_quality(x, faces) -> np.ndarray:
-    """(b,) mean ratio of the facets (1 equilateral)."""
-    t = x[faces]
-    e = np.linalg.norm(t - np.roll(t, 1, axis=1), axis=2)
-    area = 0.5 * np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1)
-    return 4.0 * np.sqrt(3.0) * area / (e**2).sum(axis=1)
 
 
 def _folded(x, faces, before) -> np.ndarray:
