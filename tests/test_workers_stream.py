@@ -40,10 +40,12 @@ def _observed_slowly() -> list:
 
 @pytest.mark.slow
 def test_a_slow_consumer_never_slows_the_engine_and_ends_on_the_final_state():
-    # Interleaved pairs, best of three each: run-to-run noise on a shared 2-core machine is
-    # 5-20 %, the streaming's own cost on the engine thread ~0.1 ms per event.
+    # Interleaved pairs, best of five each: run-to-run noise on a shared 2-core machine is
+    # 5-20 % (six pairs one evening: 0.787-0.858 s alone, 0.752-0.871 s observed), and best
+    # of three differed by up to 17 % either way; the streaming's own cost on the engine
+    # thread is ~0.1 ms per event.
     alone, observed = [], []
-    for _ in range(3):
+    for _ in range(5):
         alone.append(_unobserved())
         observed.append(_observed_slowly())
     wall, cpu, expected = min(alone)
