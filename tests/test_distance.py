@@ -8,6 +8,7 @@ import pytest
 import trimesh
 from scipy.optimize import brentq
 
+from lvstudio.engine import distance
 from lvstudio.engine.distance import SurfaceDistance, closest_point_on_triangles, distance_within
 from lvstudio.engine.errors import InputError
 from lvstudio.engine.surface import Surface
@@ -184,6 +185,25 @@ def test_a_moved_surface_is_measured_exactly_with_the_refitted_hierarchy(amplitu
     np.testing.assert_allclose(r.distance, brute_force(fresh, x), rtol=1e-12, atol=1e-14)
     np.testing.assert_allclose(r.distance, SurfaceDistance(fresh).query(x).distance, rtol=1e-13)
     np.testing.assert_array_equal(refit.surface.points, moved)
+
+
+def test_a_few_points_find_what_a_batch_finds():
+    # A few points at a time search a KD-tree ball instead of the hierarchy; the ball must
+    # reach the nearest face however far the point (and past the oversized triangle's split
+    # parts), and break ties between faces at a shared vertex or edge as the hierarchy does.
+    e = ellipsoid(3)
+    big = np.array([[-2.0, -2, 1.5], [3, -2, 1.5], [0.5, 4, 1.5]])
+    s = Surface(
+        np.concatenate([e.points, big]), np.concatenate([e.faces, [e.n_points + np.arange(3)]])
+    )
+    x = np.concatenate([mixed_points(s, np.random.default_rng(9), 300), s.points[::3]])
+    sd = SurfaceDistance(s)
+    assert len(x) > 2 * distance._FEW  # the batch goes down the hierarchy
+    batch = sd.query(x)
+    few = [sd.query(x[i : i + 5]) for i in range(0, len(x), 5)]
+    np.testing.assert_array_equal(np.concatenate([r.face for r in few]), batch.face)
+    np.testing.assert_array_equal(np.concatenate([r.distance for r in few]), batch.distance)
+    np.testing.assert_allclose(batch.distance, brute_force(s, x), rtol=1e-12, atol=1e-14)
 
 
 @pytest.mark.parametrize("slack", [1.0, 1.5, 20.0])

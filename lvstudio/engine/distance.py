@@ -36,6 +36,8 @@ from .tolerances import TOL
 #: in cache (measured: 3x faster than one pass over 100k queries), large enough to amortise the
 #: per-level Python overhead.
 _CHUNK = 2048
+#: Queries of at most this many points search by a KD-tree ball instead of the hierarchy.
+_FEW = 64
 
 
 # Geometry below is in structure-of-arrays layout: a point set is (3, q), components first, so
@@ -415,13 +417,15 @@ class SurfaceDistance:
             sl = slice(s, s + _CHUNK)
             prim[sl], exact[sl] = self._search(np.ascontiguousarray(xt[:, sl]), band)
         face = self._parent[prim]
-        tri = self.surface.triangles[face].transpose(1, 2, 0)
+        tri = self.surface.points[self.surface.faces[face]].transpose(1, 2, 0)
         closest, sq, bary = _closest(xt, tri[0], tri[1], tri[2])
         return xt, face, closest, sq, bary, exact
 
     def _search(self, x: np.ndarray, band: float | None) -> tuple[np.ndarray, np.ndarray]:
         """The nearest primitive ``(q,)`` of each point ``x (3, q)`` and whether it is exact."""
         q = x.shape[1]
+        if q <= _FEW and band is None:
+            return self._ball_search(x), np.ones(q, dtype=bool)
         _, seed = self._kd.query(x.T, k=1)
         _, ub, _ = _closest(x, *self._prims[:, :, seed])
         ub = np.sqrt(ub)
@@ -450,6 +454,23 @@ class SurfaceDistance:
         first = np.flatnonzero(d2 == best)
         _, take = np.unique(pq[first], return_index=True)
         return pp[first[take]], exact
+
+    def _ball_search(self, x: np.ndarray) -> np.ndarray:
+        """:meth:`_search` for a few points ``x (3, q)``, exact, the same primitives. The
+        nearest centroid is at most ``r`` away, so the nearest primitive has a point within
+        ``r`` and its centroid within ``r + max_radius``; the KD-tree's ball query finds those
+        in compiled code. (A descent of the hierarchy costs tens of array operations per
+        level however few the points, and the optimiser's line searches project a handful.)"""
+        r, _ = self._kd.query(x.T, k=1)
+        balls = self._kd.query_ball_point(x.T, r + self._slack + self.max_radius)
+        count = np.fromiter(map(len, balls), np.int64, len(balls))
+        pp = np.concatenate(balls).astype(np.int64, copy=False)
+        pq = np.repeat(np.arange(x.shape[1]), count)
+        _, d2, _ = _closest(x[:, pq], *self._prims[:, :, pp])
+        # The smallest distance, ties to the lowest primitive (as the hierarchy's search).
+        order = np.lexsort((pp, d2, pq))
+        first = np.r_[True, pq[order][1:] != pq[order][:-1]]
+        return pp[order][first]
 
     @cached_property
     def _pseudo_normals(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
