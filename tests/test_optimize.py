@@ -7,7 +7,13 @@ import numpy as np
 import pytest
 
 from lvstudio.engine.grid import BoxGrid
-from lvstudio.engine.optimize import _colouring, relax_on_surface, smooth_quality, untangle
+from lvstudio.engine.optimize import (
+    Leashed,
+    _colouring,
+    relax_on_surface,
+    smooth_quality,
+    untangle,
+)
 from lvstudio.engine.templates import load_template
 from lvstudio.engine.tetmesh import TetMesh
 
@@ -220,3 +226,30 @@ def test_a_high_power_raises_the_minimum_where_the_sum_has_settled(rough):
     assert np.all(np.diff(lows) >= 0)
     assert lows[-1] > lows[0] + 0.02
     assert m.quality().mean() == pytest.approx(settled.quality().mean(), abs=1e-3)
+
+
+def test_a_leashed_projector_keeps_its_vertices_near_their_anchors_on_the_target():
+    # Onto the unit sphere; anchors on it, images asked for up to a radian away.
+    def onto_sphere(p, vertices):
+        return p / np.linalg.norm(p, axis=1, keepdims=True)
+
+    onto_sphere.by_vertex = True
+    rng = np.random.default_rng(3)
+    anchor = rng.normal(size=(200, 3))
+    anchor /= np.linalg.norm(anchor, axis=1, keepdims=True)
+    wanted = anchor + rng.uniform(0.0, 1.0, (200, 1)) * rng.normal(size=(200, 3))
+    ids = np.arange(200)
+    reach = 0.1
+    out = Leashed(onto_sphere, anchor, reach)(wanted, ids)
+    free = onto_sphere(wanted, ids)
+    np.testing.assert_allclose(np.linalg.norm(out, axis=1), 1.0, atol=1e-12)
+    step = np.linalg.norm(out - anchor, axis=1)
+    near = np.linalg.norm(free - anchor, axis=1) <= reach
+    assert 0 < near.sum() < 200
+    np.testing.assert_array_equal(out[near], free[near])  # within reach: the plain image
+    # Beyond it: drawn back to about the reach at most (less where the image is far round the
+    # sphere and the line to it dives inside), and still towards the image.
+    assert (step[~near] <= 1.01 * reach).all()
+    assert (step[~near] >= 0.5 * reach).mean() > 0.8
+    closer = np.linalg.norm(out - free, axis=1) < np.linalg.norm(anchor - free, axis=1)
+    assert closer[~near].all()

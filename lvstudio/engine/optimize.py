@@ -33,6 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
+from .sphere_map import unit
 from .surface import vertex_normals
 from .tetmesh import TetMesh, signed_volumes, unique_edges, unique_rows
 from .tolerances import TOL
@@ -49,6 +50,31 @@ def project_points(project: Projector, points: np.ndarray, vertices: np.ndarray)
     if getattr(project, "by_vertex", False):
         return project(points, vertices)
     return project(points)
+
+
+class Leashed:
+    """A ``by_vertex`` projector whose vertices stay within ``reach`` of ``anchor (n, 3)``
+    (their positions when it was made): an image farther out is drawn back along the line
+    to the anchor and projected once more, so it lands about ``reach`` away, on the target.
+
+    Quality optimisation slides boundary vertices for their cells' sake alone; unleashed, a
+    vertex of a poor cell went 2.5 edges along a curved part of the target and uncovered it.
+    """
+
+    by_vertex = True
+
+    def __init__(self, project: Projector, anchor: np.ndarray, reach: float):
+        self.project, self.anchor, self.reach = project, anchor, reach
+
+    def __call__(self, points: np.ndarray, vertices: np.ndarray) -> np.ndarray:
+        out = project_points(self.project, points, vertices)
+        d = out - self.anchor[vertices]
+        far = np.linalg.norm(d, axis=1) > self.reach
+        if far.any():
+            a = self.anchor[vertices[far]]
+            pulled = a + self.reach * unit(d[far])
+            out[far] = project_points(self.project, pulled, vertices[far])
+        return out
 
 
 # Even permutations putting local vertex k first: the other three keep the cell's orientation.

@@ -48,7 +48,7 @@ from .flow import BoundaryTopology, gvf_flow
 from .grid import BoxGrid
 from .gvf import solve_gvf
 from .locate import prolongation_matrix
-from .optimize import relax_on_surface, smooth_quality, untangle
+from .optimize import Leashed, relax_on_surface, smooth_quality, untangle
 from .params import FitParams
 from .placement import apply_map, mesh_moments, placing_map
 from .sphere_map import untangle_on_sphere
@@ -60,6 +60,8 @@ log = logging.getLogger(__name__)
 
 #: Boundary vertices of cells below this quality may slide on the target while optimising.
 _SLIDE_BELOW = 0.35
+#: A sliding boundary vertex stays within this many mean boundary edges of where it was.
+_LEASH = 0.5
 #: Rounds of widening the sliding boundary around cells the optimisation left inverted.
 _WIDEN_ROUNDS = 3
 #: The last optimisation pass works on the vertices of cells below this quality ...
@@ -325,7 +327,9 @@ def optimise(mesh: TetMesh, params: FitParams, slide=None) -> TetMesh:
         near_poor = np.zeros(mesh.n_points, dtype=bool)
         near_poor[mesh.tets[q < _SLIDE_BELOW].ravel()] = True
         free |= slide[0] & near_poor
-        project = slide[1]
+        bnd = BoundaryTopology.of(mesh)
+        h = bnd.mean_edge(mesh.points[bnd.vertices])
+        project = Leashed(slide[1], mesh.points.copy(), _LEASH * h)
     for widen in range(1 + (_WIDEN_ROUNDS if slide is not None else 0)):
         bad = q <= 0
         if widen:
@@ -353,7 +357,10 @@ def optimise(mesh: TetMesh, params: FitParams, slide=None) -> TetMesh:
             poorest = np.zeros(mesh.n_points, dtype=bool)
             poorest[mesh.tets[q < _RELEASE_BELOW].ravel()] = True
             free = free | (poorest & ~interior)
-        mesh = _raise_minimum(mesh, q, free, project, params.smooth.iterations)
+        # Off the leash: on the 160-degree cap the worst cell's released vertices had to go
+        # farther (min quality 0.196 leashed, 0.207 not).
+        unleashed = None if slide is None else slide[1]
+        mesh = _raise_minimum(mesh, q, free, unleashed, params.smooth.iterations)
     return mesh
 
 
