@@ -216,3 +216,37 @@ def test_the_apex_landmark_stays_on_the_targets_tip(phantom_sample, quick):
     on_tip = np.linalg.norm(bmap.points - np.asarray(bmap.info["apex"]), axis=1) == 0.0
     assert on_tip.sum() == 1
     assert bmap.pinned[on_tip].all()
+
+
+def test_each_uncovered_probe_pulls_its_own_vertex_worst_first_on_its_own_part():
+    from lvstudio.engine.boundary_map import _distinct_nearest
+
+    # Five vertices on a line; vertex 4 is on the other part (a cap). Probes 0-2 all lie
+    # nearest vertex 0; probe 3 is on the cap, nearer vertex 1 than to vertex 4.
+    x = np.array([[0.0, 0, 0], [1, 0, 0], [2, 0, 0], [3, 0, 0], [1.5, 1, 0]])
+    part = np.array([0, 0, 0, 0, 1])
+    probes = np.array([[-0.1, 0, 0], [-0.2, 0, 0], [-0.3, 0, 0], [1.1, 0.3, 0]])
+    gap = np.array([1.0, 3.0, 2.0, 0.5])
+    on = np.array([[1, 0], [1, 0], [1, 0], [0, 1]], bool)
+    pick, vert = _distinct_nearest(x, probes, gap, on, part, k=5)
+    got = dict(zip(pick.tolist(), vert.tolist(), strict=True))
+    assert got == {1: 0, 2: 1, 0: 2, 3: 4}
+    # With only two candidates each, the least uncovered probe of the three finds none.
+    pick, vert = _distinct_nearest(x, probes, gap, on, part, k=2)
+    assert sorted(pick.tolist()) == [1, 2, 3]
+    assert len(set(vert.tolist())) == len(vert)
+
+
+@pytest.mark.slow  # ~15 s: one fit at 27.6k
+def test_the_end_systolic_apex_is_covered_at_the_default_size(phantom_sample):
+    # Issue 8's floors on the phantom's end-systolic frame, cold: its apex is a cone sharper
+    # than the template's vertices are spaced. One vertex per uncovered probe draws a ring up
+    # to the tip; moving each vertex to the mean of its probes left 1.9 % of D uncovered.
+    from lvstudio.api import fit, load_target
+
+    target = load_target(phantom_sample.path.with_name("heart_t12.off"), faces=phantom_sample.faces)
+    res = fit(target)
+    assert res.n_inverted == 0
+    assert res.report["quality"]["min"] >= 0.2
+    assert res.report["quality"]["min_dihedral_deg"] >= 5.0
+    assert res.report["fit"]["hausdorff_target_to_mesh_rel"] <= 0.01

@@ -53,6 +53,8 @@ _COVER_QUALITY = 0.25
 #: The coverage pulls stop after this many rounds without a smaller largest gap (it wanders
 #: by a few per cent once the template's resolution is reached) and keep the best round.
 _COVER_PATIENCE = 5
+#: The fractions of the way to its probe that a pulled vertex tries, longest first.
+_COVER_STEPS = (0.5, 0.25, 0.125)
 #: Boundary vertices on target faces bent more than this stay put during quality optimisation.
 _PIN_BEND = np.radians(15.0)
 #: Weight of the distance to the rim curve in the rim paths' edge costs (per edge length^2).
@@ -280,17 +282,17 @@ def map_boundary(
         sel = wrong & (region == k)
         x[sel] = parts.project(k)(x[sel])
     info["pulled_into_region"] = int(wrong.sum())
-    if relax:
-        mapped = x
-        for k in np.unique(region):
-            mine = (region == k) & ~rim
-            x = relax_on_surface(x, bnd.local, parts.project(k), iterations=relax, fixed=~mine)
-        x = _undo_turned_over(x, mapped, bnd.local, parts)
     apex = _apex_vertex(x, target, region, rim)
     held = rim.copy()  # what the coverage pulls may not move: the rims and the apex landmark
     if apex is not None:
         x[apex[0]] = surf.points[apex[1]]
         held[apex[0]] = True
+    if relax:
+        mapped = x
+        for k in np.unique(region):
+            mine = (region == k) & ~held
+            x = relax_on_surface(x, bnd.local, parts.project(k), iterations=relax, fixed=~mine)
+        x = _undo_turned_over(x, mapped, bnd.local, parts)
     x, info["coverage"] = _cover(x, bnd.local, region, held, target, parts, cover)
     info["rim_vertices"] = int(rim.sum())
     info["regions"] = {int(k): int((facet_region == k).sum()) for k in np.unique(facet_region)}
@@ -357,7 +359,9 @@ def _cover(x, faces, region, held, target: Target, parts: _Regions, rounds: int)
     # a target much finer than the template says nothing more: at most four per mesh vertex
     # (every k-th, deterministic).
     probe = np.concatenate([surf.points, surf.triangles.mean(axis=1)])
-    probe = probe[:: max(1, len(probe) // (4 * len(x)))]
+    every = max(1, len(probe) // (4 * len(x)))
+    on, part = _probe_parts(surf, region)
+    probe, on = probe[::every], on[::every]
     gaps = []
     back = SurfaceDistance(Surface(x, faces)).query(probe)
     gap, face = back.distance, back.face
@@ -378,24 +382,68 @@ def _cover(x, faces, region, held, target: Target, parts: _Regions, rounds: int)
         far = np.flatnonzero(gap > 0.1 * h)
         if not len(far) or stalled >= _COVER_PATIENCE:
             break
-        _, near = cKDTree(x[movable]).query(probe[far])
-        v = movable[near]
-        pull = np.zeros_like(x)
-        count = np.bincount(v, minlength=len(x)).astype(float)
-        for d in range(3):
-            pull[:, d] = np.bincount(v, probe[far, d] - x[v, d], minlength=len(x))
-        moved = np.flatnonzero(count > 0)
-        trial = x.copy()
-        trial[moved] += 0.5 * pull[moved] / count[moved, None]
-        for k in np.unique(region[moved]):
-            sel = moved[region[moved] == k]
-            trial[sel] = parts.project(k)(trial[sel])
-        bad = _folded(trial, faces, x) | (triangle_quality(trial[faces]) < _COVER_QUALITY)
-        undo = np.zeros(len(x), bool)
-        undo[faces[bad].ravel()] = True
-        trial[undo] = x[undo]
+        pick, v = _distinct_nearest(x[movable], probe[far], gap[far], on[far], part[movable])
+        far, v = far[pick], movable[v]
+        pull = probe[far] - x[v]
+        trial, pending = x.copy(), np.ones(len(v), bool)
+        # Halfway, or a quarter or an eighth of the way for a vertex whose longer move folds
+        # a facet or squeezes it below _COVER_QUALITY.
+        for step in _COVER_STEPS:
+            w = v[pending]
+            trial[w] = x[w] + step * pull[pending]
+            for k in np.unique(region[w]):
+                sel = w[region[w] == k]
+                trial[sel] = parts.project(k)(trial[sel])
+            bad = _folded(trial, faces, x) | (triangle_quality(trial[faces]) < _COVER_QUALITY)
+            undo = np.zeros(len(x), bool)
+            undo[faces[bad].ravel()] = True
+            pending &= undo[v]
+            trial[v[pending]] = x[v[pending]]
+            if not pending.any():
+                break
         last, x = x, _undo_turned_over(trial, x, faces, parts)
     return best[1], gaps
+
+
+def _probe_parts(surf: Surface, region: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Which probes (the target's vertices, then its face centres) lie on which part:
+    ``(on (p, k) bool, part (n,) int)``, with ``part`` the column of each mesh vertex's
+    ``region`` in ``on`` (-1 for a region the target has not). A face centre is on its face's
+    part, a vertex on the part of every face around it (a rim vertex on both sides)."""
+    tags, where = np.unique(surf.face_tags, return_inverse=True)
+    on = np.zeros((surf.n_points + surf.n_faces, len(tags)), bool)
+    on[surf.faces.ravel(), np.repeat(where, 3)] = True
+    on[surf.n_points + np.arange(surf.n_faces), where] = True
+    col = np.searchsorted(tags, region).clip(0, len(tags) - 1)
+    return on, np.where(tags[col] == region, col, -1)
+
+
+def _distinct_nearest(x, probes, gap, on, part, k: int = 6) -> tuple[np.ndarray, np.ndarray]:
+    """``(probe index, vertex index)`` pairs: each probe ``(m, 3)`` gets the nearest of its
+    ``k`` nearest vertices ``x (n, 3)`` that no probe with a larger ``gap`` took, one on the
+    probe's own part if there is one (``on``, ``part``: :func:`_probe_parts`); probes left
+    with none are left out.
+
+    A vertex nearest to several uncovered probes would move to their mean, which on a sharp
+    tip lies between them, and the tip stays uncovered; one probe per vertex recruits the
+    vertices behind it too.
+    """
+    _, near = cKDTree(x).query(probes, k=min(k, len(x)))
+    near = near.reshape(len(probes), -1)
+    taken = np.zeros(len(x), bool)
+    pick, vert = [], []
+    col = part[near]
+    ok = (col >= 0) & np.take_along_axis(on, col.clip(0), axis=1)
+    for i in np.argsort(-gap, kind="stable"):
+        free = ~taken[near[i]]
+        cand = near[i][free & ok[i]]
+        if not len(cand):
+            cand = near[i][free]
+        if len(cand):
+            taken[cand[0]] = True
+            pick.append(i)
+            vert.append(cand[0])
+    return np.array(pick, np.int64), np.array(vert, np.int64)
 
 
 def _undo_turned_over(x, before, faces, parts: _Regions) -> np.ndarray:
