@@ -36,8 +36,10 @@ from .tolerances import TOL
 #: in cache (measured: 3x faster than one pass over 100k queries), large enough to amortise the
 #: per-level Python overhead.
 _CHUNK = 2048
-#: Queries of at most this many points search by a KD-tree ball instead of the hierarchy.
-_FEW = 64
+#: Queries of at most this many points search a KD-tree ball instead of the hierarchy: below
+#: it the ball's smaller cost per query wins, above it the hierarchy's smaller cost per point
+#: (5 points: 0.5 vs 1.3 ms; 30: about even; 500: 18 vs 3.5 ms).
+_FEW = 16
 
 
 # Geometry below is in structure-of-arrays layout: a point set is (3, q), components first, so
