@@ -57,6 +57,8 @@ _COVER_PATIENCE = 5
 _COVER_STEPS = (0.5, 0.25, 0.125)
 #: Boundary vertices on target faces bent more than this stay put during quality optimisation.
 _PIN_BEND = np.radians(15.0)
+#: Cost factor of a rim path's edges at another rim or next to it.
+_AVOID = 20.0
 #: Weight of the distance to the rim curve in the rim paths' edge costs (per edge length^2).
 _RIM_PENALTY = 20.0
 
@@ -260,8 +262,15 @@ def map_boundary(
     rim = np.zeros(len(u), bool)
     rim_tag = np.zeros(len(u), np.int32)
     rim_edges = []
+    ring = _neighbours(bnd)
+    spaced = False
     for cap in target.caps:
-        path = _rim_path(bnd, u, s[cap.loop])
+        path = _rim_path(bnd, u, s[cap.loop], np.zeros(len(u), bool))
+        if _bridges(bnd.local, rim, path):
+            # Where two rims run closer than an edge, a facet from rim to rim cuts the ridge
+            # between them: this rim keeps a row of wall vertices off the other.
+            path = _rim_path(bnd, u, s[cap.loop], rim | (ring @ rim > 0))
+            spaced = True
         if len(path) < 3:
             log.warning("cap %s: its rim is too small for the template to follow", cap.name)
             continue
@@ -270,6 +279,10 @@ def map_boundary(
         rim_tag[path] = cap.tag
         rim_edges.append(np.sort(np.stack([path, np.roll(path, -1)], axis=1), axis=1))
     cuts = np.concatenate(rim_edges) if rim_edges else np.zeros((0, 2), np.int64)
+    if spaced:  # the row between two rims goes midway
+        between = _between_rims(ring, rim_tag, rim)
+        on_rim = ring[between][:, rim]
+        u[between] = unit(on_rim @ u[rim] / on_rim.sum(axis=1))
     facet_region = _facet_regions(bnd, u, cuts, locator, surf.face_tags)
     region = np.full(len(u), WALL, np.int32)
     for k in np.unique(facet_region):  # caps after the wall, so a cap's region wins at rims
@@ -491,31 +504,64 @@ def _folded(x, faces, before) -> np.ndarray:
     return np.einsum("ij,ij->i", _normals(x, faces), _normals(before, faces)) < 0.8
 
 
+def _neighbours(bnd: BoundaryTopology) -> sp.csr_matrix:
+    """(nb, nb) 0/1 adjacency of the boundary's vertices."""
+    e = _edges(bnd)
+    n = len(bnd.vertices)
+    one = np.ones(2 * len(e))
+    return sp.csr_matrix((one, (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), (n, n))
+
+
+def _bridges(faces: np.ndarray, rim: np.ndarray, path: np.ndarray) -> bool:
+    """Whether a facet ``faces (b, 3)`` would have all its corners on the rims ``rim (nb,)
+    bool`` and the new rim ``path``, with corners on both."""
+    new = np.zeros(len(rim), bool)
+    new[path] = True
+    on, old = (rim | new)[faces], rim[faces]
+    return bool((on.all(axis=1) & new[faces].any(axis=1) & old.any(axis=1)).any())
+
+
+def _between_rims(ring: sp.csr_matrix, rim_tag: np.ndarray, rim: np.ndarray) -> np.ndarray:
+    """(nb,) bool, the vertices off the rims with neighbours on two different rims."""
+    tags = np.unique(rim_tag[rim])
+    if len(tags) < 2:
+        return np.zeros(len(rim), bool)
+    touch = np.stack([ring @ (rim & (rim_tag == t)) > 0 for t in tags], axis=1)
+    return ~rim & (touch.sum(axis=1) >= 2)
+
+
 def _edges(bnd: BoundaryTopology) -> np.ndarray:
     f = bnd.local
     e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
     return np.unique(np.sort(e, axis=1), axis=0)
 
 
-def _rim_path(bnd: BoundaryTopology, u: np.ndarray, curve: np.ndarray) -> np.ndarray:
-    """A simple closed path of template vertices along the spherical polyline ``curve``."""
+def _rim_path(
+    bnd: BoundaryTopology, u: np.ndarray, curve: np.ndarray, avoid: np.ndarray
+) -> np.ndarray:
+    """A simple closed path of template vertices along the spherical polyline ``curve``,
+    off the vertices ``avoid (nb,) bool`` (the other rims and their neighbours)."""
     e = _edges(bnd)
     length = np.linalg.norm(u[e[:, 0]] - u[e[:, 1]], axis=1)
     h = float(length.mean())
     dense = _resample(curve, h / 4)
     off, _ = cKDTree(dense).query(0.5 * (u[e[:, 0]] + u[e[:, 1]]))
     w = length * (1.0 + _RIM_PENALTY * (off / h) ** 2)
+    w[avoid[e].any(axis=1)] *= _AVOID
     n = len(u)
     G = sp.coo_matrix(
         (np.r_[w, w], (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(n, n)
     ).tocsr()
-    _, seeds = cKDTree(u).query(_resample(curve, h))
+    allowed = np.flatnonzero(~avoid)
+    seeds = allowed[cKDTree(u[allowed]).query(_resample(curve, h))[1]]
     seeds = seeds[np.r_[True, seeds[1:] != seeds[:-1]]]
     if len(seeds) > 1 and seeds[0] == seeds[-1]:
         seeds = seeds[:-1]
     if len(seeds) < 3:
         return seeds
-    _, pred = dijkstra(G, indices=seeds, return_predecessors=True, limit=40 * h)
+    # A leg between two seeds is a few edges, or a detour round the avoided vertices.
+    reach = 40 * h * (_AVOID if avoid.any() else 1.0)
+    _, pred = dijkstra(G, indices=seeds, return_predecessors=True, limit=reach)
     walk: list[int] = []
     for i, a in enumerate(seeds):
         b = seeds[(i + 1) % len(seeds)]
