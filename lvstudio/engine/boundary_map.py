@@ -57,6 +57,11 @@ _COVER_PATIENCE = 5
 _COVER_STEPS = (0.5, 0.25, 0.125)
 #: Boundary vertices on target faces bent more than this stay put during quality optimisation.
 _PIN_BEND = np.radians(15.0)
+#: Rims closer than this many mean edges of the template keep a row of wall vertices between
+#: them. Measured: the close-orifices variant's rims are 0.66 edges apart at 27.6k (a facet
+#: from rim to rim cut the ridge between them by 1.5 % of D); the phantom's 1.2 at 3.8k, where
+#: a row lowered the coverage (2.1 -> 3.8 % of D) in the one orientation whose paths met.
+_SPACE_BELOW = 0.75
 #: Cost factor of a rim path's edges at another rim or next to it.
 _AVOID = 20.0
 #: Weight of the distance to the rim curve in the rim paths' edge costs (per edge length^2).
@@ -263,14 +268,16 @@ def map_boundary(
     rim_tag = np.zeros(len(u), np.int32)
     rim_edges = []
     ring = _neighbours(bnd)
+    edge = bnd.mean_edge(proxy)
     spaced = False
-    for cap in target.caps:
-        path = _rim_path(bnd, u, s[cap.loop], np.zeros(len(u), bool))
-        if _bridges(bnd.local, rim, path):
-            # Where two rims run closer than an edge, a facet from rim to rim cuts the ridge
-            # between them: this rim keeps a row of wall vertices off the other.
-            path = _rim_path(bnd, u, s[cap.loop], rim | (ring @ rim > 0))
+    for i, cap in enumerate(target.caps):
+        avoid = np.zeros(len(u), bool)
+        if _rims_closer_than(target, i, _SPACE_BELOW * edge):
+            # A facet from rim to rim would cut the wall's ridge between them: this rim
+            # keeps a row of wall vertices off the others.
+            avoid = rim | (ring @ rim > 0)
             spaced = True
+        path = _rim_path(bnd, u, s[cap.loop], avoid)
         if len(path) < 3:
             log.warning("cap %s: its rim is too small for the template to follow", cap.name)
             continue
@@ -512,13 +519,12 @@ def _neighbours(bnd: BoundaryTopology) -> sp.csr_matrix:
     return sp.csr_matrix((one, (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), (n, n))
 
 
-def _bridges(faces: np.ndarray, rim: np.ndarray, path: np.ndarray) -> bool:
-    """Whether a facet ``faces (b, 3)`` would have all its corners on the rims ``rim (nb,)
-    bool`` and the new rim ``path``, with corners on both."""
-    new = np.zeros(len(rim), bool)
-    new[path] = True
-    on, old = (rim | new)[faces], rim[faces]
-    return bool((on.all(axis=1) & new[faces].any(axis=1) & old.any(axis=1)).any())
+def _rims_closer_than(target: Target, i: int, gap: float) -> bool:
+    """Whether cap ``i``'s rim comes within ``gap`` of an earlier cap's rim (on the target)."""
+    loop = target.surface.points[target.caps[i].loop]
+    return any(
+        cKDTree(target.surface.points[c.loop]).query(loop)[0].min() < gap for c in target.caps[:i]
+    )
 
 
 def _between_rims(ring: sp.csr_matrix, rim_tag: np.ndarray, rim: np.ndarray) -> np.ndarray:
