@@ -61,7 +61,7 @@ log = logging.getLogger(__name__)
 #: Boundary vertices of cells below this quality may slide on the target while optimising.
 _SLIDE_BELOW = 0.35
 #: A sliding boundary vertex stays within this many mean boundary edges of where it was.
-_LEASH = 0.25
+_LEASH = 0.5
 #: Rounds of widening the sliding boundary around cells the optimisation left inverted.
 _WIDEN_ROUNDS = 3
 #: The last optimisation pass works on the vertices of cells below this quality ...
