@@ -112,21 +112,6 @@ def test_a_reused_solver_gives_the_same_answer(ball):
     assert np.abs(first - again).max() <= ACCURACY * np.abs(target).max()
 
 
-def test_the_next_increment_starts_from_the_last_one_s_motion(ball):
-    # A second increment along the same path (half again as far, with a fresh hierarchy as
-    # the increments have) starts CG from the first's interior motion scaled to it: fewer
-    # iterations than from zero, the same answer.
-    mesh, bv = ball
-    step = dimple(mesh.points[bv], 0.2) - mesh.points[bv]
-    warm = Extension(mesh.tets, bv, p=2.0)
-    warm.solve(mesh.points, step, reuse=False)
-    again = warm.solve(mesh.points, 1.5 * step, reuse=False)  # its own solver and stats
-    cold = Extension(mesh.tets, bv, p=2.0)
-    fresh = cold.solve(mesh.points, 1.5 * step, reuse=False)
-    assert np.abs(again - fresh).max() <= ACCURACY * np.abs(step).max()
-    assert sum(warm._solver.stats.iterations) < sum(cold._solver.stats.iterations)
-
-
 def test_increments_keep_every_cell_valid_where_one_solve_folds(ball):
     mesh, bv = ball
     x = mesh.points

@@ -62,7 +62,7 @@ class Extension:
     def __post_init__(self):
         self._solver: SPDSolver | None = None
         self._fresh: int | None = None  # CG iterations right after the last setup
-        self._last: tuple[np.ndarray, float] | None = None  # interior motion, |d_fixed|
+        self._last: np.ndarray | None = None
 
     def solve(self, points: np.ndarray, d_fixed: np.ndarray, reuse: bool = True) -> np.ndarray:
         """Displacement ``(n, 3)`` of every vertex of the mesh at ``points (n, 3)`` whose fixed
@@ -74,13 +74,9 @@ class Extension:
             A = fem.stiffness(basis, w)
             A_II, b_I, free = fem.condense(A, np.zeros((mesh.n_points, 3)), self.fixed, d_fixed)
             solver = self._solver_for(A_II, reuse, None)
-            # The last increment's interior motion, scaled to this one's boundary motion: the
-            # increments are steps along one path, and CG starts next to the answer.
-            x0 = None
-            if self._last is not None:
-                x0 = self._last[0] * (np.linalg.norm(d_fixed) / max(self._last[1], 1e-300))
+            x0 = None if self._last is None or not reuse else self._last
             d_I = solver.solve(b_I, x0=x0)
-            self._last = (d_I, np.linalg.norm(d_fixed))
+            self._last = d_I
             return fem.expand(d_I, free, self.fixed, d_fixed)
         if self.model == "elastic":
             nu = 0.3
