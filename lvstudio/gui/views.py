@@ -129,6 +129,10 @@ class View3D(QtWidgets.QFrame):
         layout.addLayout(self.header)
         self.plotter = QtInteractor(self, auto_update=False, multi_samples=0)
         self.plotter.setAcceptDrops(False)  # files dropped anywhere open in the main window
+        # A native child window: its GL compositing stays inside it. Without one, every render
+        # and every label or progress repaint made Qt recompose the whole 1600x1000 window in
+        # software GL (70-135 ms measured during a fit, 13 ms median with native views).
+        self.plotter.setAttribute(QtCore.Qt.WidgetAttribute.WA_NativeWindow)
         self.plotter.iren.clear_key_event_callbacks()  # no 'q' closing the view, etc.
         self.plotter.set_background(COLOURS["background_bottom"], top=COLOURS["background_top"])
         # One headlight instead of pyvista's five-light kit: every fragment pays for every light
