@@ -106,6 +106,22 @@ class RenderQueue(QtCore.QObject):
         return not self._pending
 
 
+class Interactor(QtInteractor):
+    """pyvistaqt's interactor without QWidget's repaint on a focus change.
+
+    A view draws no focus frame, but QWidget repaints on focus in and out, and a paint that
+    VTK did not ask for re-renders the scene (pyvistaqt cannot tell that nothing changed):
+    activating the window, whose first view has the focus, cost a full render of the heart
+    (43-50 ms measured) in the same pass as the first repaint of a run started with F5.
+    """
+
+    def focusInEvent(self, event) -> None:  # noqa: N802 (Qt's name)
+        event.accept()
+
+    def focusOutEvent(self, event) -> None:  # noqa: N802
+        event.accept()
+
+
 class View3D(QtWidgets.QFrame):
     """A titled 3D view: a header (title, options, save image) above a QtInteractor."""
 
@@ -127,7 +143,7 @@ class View3D(QtWidgets.QFrame):
         self.header.addWidget(label)
         self.header.addStretch(1)
         layout.addLayout(self.header)
-        self.plotter = QtInteractor(self, auto_update=False, multi_samples=0)
+        self.plotter = Interactor(self, auto_update=False, multi_samples=0)
         self.plotter.setAcceptDrops(False)  # files dropped anywhere open in the main window
         # A native child window: its GL compositing stays inside it. Without one, every render
         # and every label or progress repaint made Qt recompose the whole 1600x1000 window in
