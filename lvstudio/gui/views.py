@@ -182,13 +182,20 @@ class View3D(QtWidgets.QFrame):
         return widget
 
     def set_hint(self, text: str) -> None:
-        """A short text in the view's corner ('' removes it)."""
-        self.plotter.remove_actor("hint", render=False)
-        if text:
+        """A short text in the view's corner ('' hides it)."""
+        self._show_hint(text)
+        self.request_render()
+
+    def _show_hint(self, text: str) -> None:
+        # One text actor per view whose text changes: removing and adding it took 3 ms per
+        # view (10-19 ms with the CPU shared), three times in the pass that starts a run.
+        if self._hint is None:
             self._hint = self.plotter.add_text(
                 text, position="upper_left", font_size=9, color="#d8dee9", name="hint", render=False
             )
-        self.request_render()
+        else:
+            self._hint.set_text("upper_left", text)
+        self._hint.SetVisibility(bool(text))
 
     def request_render(self) -> None:
         if not self._closed:
@@ -612,7 +619,7 @@ class FieldView(View3D):
 
     def _build_grid(self, origin, h: float, shape) -> None:
         self.grid_image = scene.grid_image(origin, h, shape)
-        self.plotter.remove_actor("hint", render=False)
+        self._show_hint("")
         self.origin = np.array(self.grid_image.center)
         self._widget.PlaceWidget(self.grid_image.bounds)
         self._widget.SetOrigin(*self.origin)
@@ -755,7 +762,7 @@ class MeshView(View3D):
                 else:
                     self._kept = np.arange(len(self.tets))
                 self.grid = scene.tet_grid(self.points, self.tets[self._kept])
-                self.plotter.remove_actor("hint", render=False)
+                self._show_hint("")
                 self._shown = ""
             elif "points" in d:
                 self.grid.points = self.points
