@@ -106,6 +106,22 @@ class RenderQueue(QtCore.QObject):
         return not self._pending
 
 
+class Interactor(QtInteractor):
+    """pyvistaqt's interactor without QWidget's repaint on a focus change.
+
+    A view draws no focus frame, but QWidget repaints on focus in and out, and a paint that
+    VTK did not ask for re-renders the scene (pyvistaqt cannot tell that nothing changed):
+    activating the window, whose first view has the focus, cost a full render of the heart
+    (43-50 ms measured) in the same pass as the first repaint of a run started with F5.
+    """
+
+    def focusInEvent(self, event) -> None:  # noqa: N802 (Qt's name)
+        event.accept()
+
+    def focusOutEvent(self, event) -> None:  # noqa: N802
+        event.accept()
+
+
 class View3D(QtWidgets.QFrame):
     """A titled 3D view: a header (title, options, save image) above a QtInteractor."""
 
@@ -127,8 +143,12 @@ class View3D(QtWidgets.QFrame):
         self.header.addWidget(label)
         self.header.addStretch(1)
         layout.addLayout(self.header)
-        self.plotter = QtInteractor(self, auto_update=False, multi_samples=0)
+        self.plotter = Interactor(self, auto_update=False, multi_samples=0)
         self.plotter.setAcceptDrops(False)  # files dropped anywhere open in the main window
+        # A native child window: its GL compositing stays inside it. Without one, every render
+        # and every label or progress repaint made Qt recompose the whole 1600x1000 window in
+        # software GL (70-135 ms measured during a fit, 13 ms median with native views).
+        self.plotter.setAttribute(QtCore.Qt.WidgetAttribute.WA_NativeWindow)
         self.plotter.iren.clear_key_event_callbacks()  # no 'q' closing the view, etc.
         self.plotter.set_background(COLOURS["background_bottom"], top=COLOURS["background_top"])
         # One headlight instead of pyvista's five-light kit: every fragment pays for every light
@@ -162,13 +182,20 @@ class View3D(QtWidgets.QFrame):
         return widget
 
     def set_hint(self, text: str) -> None:
-        """A short text in the view's corner ('' removes it)."""
-        self.plotter.remove_actor("hint", render=False)
-        if text:
+        """A short text in the view's corner ('' hides it)."""
+        self._show_hint(text)
+        self.request_render()
+
+    def _show_hint(self, text: str) -> None:
+        # One text actor per view whose text changes: removing and adding it took 3 ms per
+        # view (10-19 ms with the CPU shared), three times in the pass that starts a run.
+        if self._hint is None:
             self._hint = self.plotter.add_text(
                 text, position="upper_left", font_size=9, color="#d8dee9", name="hint", render=False
             )
-        self.request_render()
+        else:
+            self._hint.set_text("upper_left", text)
+        self._hint.SetVisibility(bool(text))
 
     def request_render(self) -> None:
         if not self._closed:
@@ -592,7 +619,7 @@ class FieldView(View3D):
 
     def _build_grid(self, origin, h: float, shape) -> None:
         self.grid_image = scene.grid_image(origin, h, shape)
-        self.plotter.remove_actor("hint", render=False)
+        self._show_hint("")
         self.origin = np.array(self.grid_image.center)
         self._widget.PlaceWidget(self.grid_image.bounds)
         self._widget.SetOrigin(*self.origin)
@@ -735,7 +762,7 @@ class MeshView(View3D):
                 else:
                     self._kept = np.arange(len(self.tets))
                 self.grid = scene.tet_grid(self.points, self.tets[self._kept])
-                self.plotter.remove_actor("hint", render=False)
+                self._show_hint("")
                 self._shown = ""
             elif "points" in d:
                 self.grid.points = self.points
