@@ -170,12 +170,16 @@ def distance_within(
         raise ValueError("distance_within: a point is farther from the surface than its bound")
     t = tri[pairs.indices].transpose(1, 2, 0)
     _, sq, _ = _closest(np.ascontiguousarray(x[row].T), t[0], t[1], t[2])
-    start = pairs.indptr[:-1]
-    best = np.minimum.reduceat(sq, start)
-    # The first candidate at the minimum, as a search in face order would report it.
-    first = np.flatnonzero(sq == best[row])
-    first = first[np.r_[True, row[first][1:] != row[first][:-1]]]
-    return np.sqrt(best), pairs.indices[first]
+    take = _nearest_candidates(row, pairs.indices, sq)
+    return np.sqrt(sq[take]), pairs.indices[take]
+
+
+def _nearest_candidates(query: np.ndarray, cand: np.ndarray, d2: np.ndarray) -> np.ndarray:
+    """Per query (``0..q-1``, each with a candidate), the position in the pair arrays
+    ``query, cand, d2 (p,)`` of its candidate at the smallest ``d2``, ties to the lowest
+    candidate (as a search in index order reports it)."""
+    order = np.lexsort((cand, d2, query))
+    return order[np.r_[True, query[order][1:] != query[order][:-1]]]
 
 
 @dataclass(frozen=True, eq=False)
@@ -469,10 +473,7 @@ class SurfaceDistance:
         pp = np.concatenate(balls).astype(np.int64, copy=False)
         pq = np.repeat(np.arange(x.shape[1]), count)
         _, d2, _ = _closest(x[:, pq], *self._prims[:, :, pp])
-        # The smallest distance, ties to the lowest primitive (as the hierarchy's search).
-        order = np.lexsort((pp, d2, pq))
-        first = np.r_[True, pq[order][1:] != pq[order][:-1]]
-        return pp[order][first]
+        return pp[_nearest_candidates(pq, pp, d2)]  # ties as the hierarchy's search breaks them
 
     @cached_property
     def _pseudo_normals(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
