@@ -267,7 +267,9 @@ def map_boundary(
     rim = np.zeros(len(u), bool)
     rim_tag = np.zeros(len(u), np.int32)
     rim_edges = []
-    ring = _neighbours(bnd)
+    # A copy: comparing a sparse matrix sorts its indices in place, and this one is cached
+    # with the connectivity; its next product would then sum in another order.
+    ring = (bnd.umbrella.copy() > 0).astype(np.float64)  # the 0/1 vertex adjacency
     edge = bnd.mean_edge(proxy)
     spaced = False
     for i, cap in enumerate(target.caps):
@@ -509,14 +511,6 @@ def _normals(x, faces) -> np.ndarray:
 def _folded(x, faces, before) -> np.ndarray:
     """(b,) facets whose normal turned by more than 60 degrees from ``before``."""
     return np.einsum("ij,ij->i", _normals(x, faces), _normals(before, faces)) < 0.8
-
-
-def _neighbours(bnd: BoundaryTopology) -> sp.csr_matrix:
-    """(nb, nb) 0/1 adjacency of the boundary's vertices."""
-    e = _edges(bnd)
-    n = len(bnd.vertices)
-    one = np.ones(2 * len(e))
-    return sp.csr_matrix((one, (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), (n, n))
 
 
 def _rims_closer_than(target: Target, i: int, gap: float) -> bool:
