@@ -20,8 +20,17 @@ HISTORY_KEYS = ("step", "volume", "min_quality", "mean_quality")
 FIT_KEYS = ("fit_mean", "fit_max")
 
 
+#: Figure margins in pixels (left, right, bottom, top): room for the tick labels, the axis
+#: labels and the title at the default font size. Fixed margins instead of matplotlib's
+#: constrained layout, whose solver took half of every fit's plotting time (0.2 of 0.4 s).
+_MARGINS_PX = (84, 20, 50, 44)
+
+
 def _figure(size: tuple[int, int], dpi: int) -> Figure:
-    fig = Figure(figsize=(size[0] / dpi, size[1] / dpi), dpi=dpi, layout="constrained")
+    fig = Figure(figsize=(size[0] / dpi, size[1] / dpi), dpi=dpi)
+    left, right, bottom, top = _MARGINS_PX
+    w, h = size
+    fig.subplots_adjust(left=left / w, right=1 - right / w, bottom=bottom / h, top=1 - top / h)
     FigureCanvasAgg(fig)
     return fig
 
