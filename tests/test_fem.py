@@ -313,6 +313,24 @@ def test_condense_expand_round_trip(ball):
     np.testing.assert_array_equal(x[fixed], x_true[fixed])
 
 
+@pytest.mark.parametrize("k", [4, 12])
+def test_assembly_sums_every_local_entry_into_a_sorted_csr_pattern(k):
+    # Cells that repeat a dof, and dofs no cell uses, included: the pattern is built from the
+    # cells' distinct pairs, and these are its corner cases.
+    rng = np.random.default_rng(0)
+    n = 60
+    dofs = rng.integers(0, 50, (200, k))
+    dofs[5, 1] = dofs[5, 0]
+    local = rng.standard_normal((200, k, k))
+    A = fem.assemble(dofs, local, n)
+    rows, cols = np.repeat(dofs, k, axis=1).ravel(), np.tile(dofs, (1, k)).ravel()
+    B = sp.csr_matrix((local.ravel(), (rows, cols)), shape=(n, n))
+    B.sum_duplicates()
+    np.testing.assert_array_equal(A.indptr, B.indptr)
+    np.testing.assert_array_equal(A.indices, B.indices)
+    np.testing.assert_allclose(A.data, B.data, rtol=1e-13, atol=1e-13)
+
+
 @pytest.fixture(scope="module")
 def spd_system(ball):
     K = fem.stiffness(ball)

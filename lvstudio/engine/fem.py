@@ -61,28 +61,59 @@ class _Pattern:
     """The CSR sparsity of a connectivity, and where each local entry lands in it.
 
     Assembling into a known pattern is one ``bincount`` instead of a COO sort, which matters
-    when the same connectivity is assembled every deformation step.
+    when the same connectivity is assembled every deformation step. The pattern is symmetric,
+    so it is built from the cells' distinct dof pairs (6 per tetrahedron, not 16 entries):
+    ~3x less to sort.
     """
 
     def __init__(self, dofs: np.ndarray, n: int):
-        k = dofs.shape[1]
-        rows = np.repeat(dofs, k, axis=1).ravel()
-        cols = np.tile(dofs, (1, k)).ravel()
-        key = rows * n + cols
-        order = np.argsort(key, kind="stable")  # a sort: np.unique is ~5x slower here
-        sk = key[order]
-        first = np.ones(len(sk), dtype=bool)
-        first[1:] = sk[1:] != sk[:-1]
-        uniq = sk[first]
-        self.slot = np.zeros(len(key), dtype=np.int64)
-        self.slot[order] = np.cumsum(first) - 1
-        self.indptr = np.searchsorted(uniq // n, np.arange(n + 1)).astype(np.int64)
-        self.indices = (uniq % n).astype(np.int64)
+        m, k = dofs.shape
+        ia, ib = np.triu_indices(k, 1)
+        a, b = dofs[:, ia].ravel(), dofs[:, ib].ravel()
+        lo, hi = np.minimum(a, b), np.maximum(a, b)
+        pairs, pair_of = _first_of_each(lo * n + hi)  # pair_of: (m * k(k-1)/2,) into pairs
+        is_off = pairs // n != pairs % n  # a cell that repeats a dof adds to the diagonal
+        off = pairs[is_off]
+        used = np.flatnonzero(np.bincount(dofs.ravel(), minlength=n))
+        # Every entry of the pattern: the (lo, hi) pairs, their mirrors, the diagonal; its
+        # slot is its rank in row-major order.
+        keys = np.concatenate([off, (off % n) * n + off // n, used * (n + 1)])
+        order = np.argsort(keys, kind="stable")
+        rank = np.zeros(len(keys), dtype=np.int64)
+        rank[order] = np.arange(len(keys))
+        diag = np.zeros(n, dtype=np.int64)
+        diag[used] = rank[2 * len(off) :]
+        upper = diag[pairs // n]  # the slots of (lo, hi) and of (hi, lo)
+        lower = upper.copy()
+        upper[is_off] = rank[: len(off)]
+        lower[is_off] = rank[len(off) : 2 * len(off)]
+        slot = np.zeros((m, k, k), dtype=np.int64)
+        slot[:, np.arange(k), np.arange(k)] = diag[dofs]
+        pair_of = pair_of.reshape(m, -1)
+        a_is_lo = (a <= b).reshape(m, -1)
+        slot[:, ia, ib] = np.where(a_is_lo, upper[pair_of], lower[pair_of])
+        slot[:, ib, ia] = np.where(a_is_lo, lower[pair_of], upper[pair_of])
+        self.slot = slot.ravel()
+        sk = keys[order]
+        self.indptr = np.searchsorted(sk // n, np.arange(n + 1)).astype(np.int64)
+        self.indices = (sk % n).astype(np.int64)
         self.n = n
 
     def matrix(self, local: np.ndarray) -> sp.csr_matrix:
         data = np.bincount(self.slot, local.ravel(), minlength=len(self.indices))
         return sp.csr_matrix((data, self.indices, self.indptr), shape=(self.n, self.n))
+
+
+def _first_of_each(key: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(sorted distinct keys, index of each key among them)``: ``np.unique`` with
+    ``return_inverse``, by one stable argsort (``np.unique`` is ~2x slower here)."""
+    order = np.argsort(key, kind="stable")
+    sk = key[order]
+    first = np.ones(len(sk), dtype=bool)
+    first[1:] = sk[1:] != sk[:-1]
+    inverse = np.zeros(len(key), dtype=np.int64)
+    inverse[order] = np.cumsum(first) - 1
+    return sk[first], inverse
 
 
 _PATTERNS: dict[tuple[int, int, int], tuple[weakref.ref, _Pattern]] = {}
