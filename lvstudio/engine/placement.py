@@ -82,39 +82,43 @@ def solid_moments(surface: Surface) -> SolidMoments:
     second = m2 / 120.0  # vol6/6 * 1/20
     cov = second / volume - np.outer(centroid, centroid)
 
-    corners = np.stack(
-        [np.broadcast_to(-centroid, a.shape), a - centroid, b - centroid, c - centroid], axis=1
-    )
+    corners = [np.broadcast_to(-centroid, a.shape), a - centroid, b - centroid, c - centroid]
     third = _third_moment(vol6 / 6.0, corners)
     return SolidMoments(float(volume), centroid + origin, cov, third)
 
 
 def mesh_moments(mesh: TetMesh) -> SolidMoments:
     """The same moments for a tetrahedral mesh (sum over its cells)."""
-    x = mesh.points[mesh.tets]
+    x = [mesh.points[mesh.tets[:, v]] for v in range(4)]  # corner by corner, contiguous
     vol = mesh.signed_volumes
-    cen = x.mean(axis=1)
     volume = vol.sum()
-    centroid = (vol[:, None] * cen).sum(axis=0) / volume
-    d = x - centroid
-    s = d.sum(axis=1)
-    m2 = np.einsum("k,ki,kj->ij", vol, s, s) + np.einsum("k,kvi,kvj->ij", vol, d, d)
-
+    centroid = (vol @ sum(x)) / 4.0 / volume
+    d = [xv - centroid for xv in x]
+    s = sum(d)
+    m2 = (vol[:, None] * s).T @ s + sum((vol[:, None] * dv).T @ dv for dv in d)
     return SolidMoments(float(volume), centroid, m2 / 20.0 / volume, _third_moment(vol, d))
 
 
-def _third_moment(vol: np.ndarray, d: np.ndarray) -> np.ndarray:
+def _third_moment(vol: np.ndarray, corners: list[np.ndarray]) -> np.ndarray:
     """(3, 3, 3) ``sum int x (x) x (x) x dV`` over tetrahedra of volumes ``vol (m,)`` and
-    corners ``d (m, 4, 3)``: simplex monomial integration, ``int_T (u . x)^3 = V/20 h3``
-    with h3 the complete homogeneous cubic of the corners, ``(s1^3 + 3 s1 s2 + 2 s3) / 6``,
-    polarised into a tensor."""
-    s1 = d.sum(axis=1)
-    s2 = np.einsum("mvi,mvj->mij", d, d)
-    t = np.einsum("m,mi,mj,mk->ijk", vol, s1, s1, s1, optimize=True)
-    mixed = np.einsum("m,mi,mjk->ijk", vol, s1, s2, optimize=True)
+    corners ``corners`` (four ``(m, 3)`` arrays): simplex monomial integration,
+    ``int_T (u . x)^3 = V/20 h3`` with h3 the complete homogeneous cubic of the corners,
+    ``(s1^3 + 3 s1 s2 + 2 s3) / 6``, polarised into a tensor."""
+    # Each sum over cells is a (3, m) @ (m, 9) product: BLAS, where four-operand einsums over
+    # the 27.6k template's 140k cells took 0.25 s.
+    s1 = sum(corners)
+    ws1 = (vol[:, None] * s1).T
+    t = (ws1 @ _outer(s1)).reshape(3, 3, 3)
+    mixed = (ws1 @ sum(_outer(dv) for dv in corners)).reshape(3, 3, 3)
     t += mixed + mixed.transpose(1, 0, 2) + mixed.transpose(1, 2, 0)
-    t += 2.0 * np.einsum("m,mvi,mvj,mvk->ijk", vol, d, d, d, optimize=True)
+    for dv in corners:
+        t += 2.0 * ((vol[:, None] * dv).T @ _outer(dv)).reshape(3, 3, 3)
     return t / 120.0
+
+
+def _outer(x: np.ndarray) -> np.ndarray:
+    """(m, 9) the row-wise outer products of ``x (m, 3)`` with itself, flattened."""
+    return (x[:, :, None] * x[:, None, :]).reshape(len(x), 9)
 
 
 def placing_map(
