@@ -219,6 +219,20 @@ def test_distance_within_a_bound_is_exact(slack):
     np.testing.assert_allclose(np.sqrt(d2), ref, rtol=1e-12, atol=1e-14)
 
 
+def test_distance_within_finds_a_long_face_whose_corners_are_all_far():
+    # A fine sphere plus one big triangle beside it (a stretched facet): next to the big
+    # triangle's middle, its corners are ~10 radii away, though the triangle is 0.01 away.
+    s = ellipsoid(3)
+    big = np.array([[3.0, -10.0, -10.0], [3.0, 10.0, -10.0], [3.0, 0.0, 10.0]])
+    points = np.concatenate([s.points, big])
+    faces = np.concatenate([s.faces, [[len(s.points), len(s.points) + 1, len(s.points) + 2]]])
+    x = np.array([[3.01, 0.0, 0.0], [2.99, 1.0, -2.0], [0.8, 0.0, 0.0]])
+    ref = brute_force(Surface(points, faces), x)
+    d, face = distance_within(points, faces, x, ref * 1.5)
+    np.testing.assert_allclose(d, ref, rtol=1e-12)
+    assert face[:2].tolist() == [len(faces) - 1] * 2
+
+
 def test_distance_within_refuses_a_bound_that_reaches_no_face():
     s = ellipsoid(2)
     with pytest.raises(ValueError, match="bound"):

@@ -40,6 +40,9 @@ _CHUNK = 2048
 #: it the ball's smaller cost per query wins, above it the hierarchy's smaller cost per point
 #: (5 points: 0.5 vs 1.3 ms; 30: about even; 500: 18 vs 3.5 ms).
 _FEW = 16
+#: :func:`distance_within` measures faces whose longest edge exceeds this many times the
+#: median's apart, with their own reach.
+_LONG_EDGE = 2.0
 
 
 # Geometry below is in structure-of-arrays layout: a point set is (3, q), components first, so
@@ -142,28 +145,21 @@ def distance_within(
     (f, 3)``, for points known to lie within ``bound (q,)`` of it; returns ``(distance (q,),
     face (q,))``, the face where each is reached.
 
-    Only the faces with a corner within ``bound`` plus the longest edge are measured: every
+    Only the faces with a corner within ``bound`` plus their longest edge are measured: every
     corner of the face holding the nearest point is that close. For a few points next to a
     moving surface this costs less than refitting a :class:`SurfaceDistance`.
     """
     tri = points[faces]
+    longest = np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2).max(axis=1)
+    # Two reaches: one for the typical faces, one for the few long ones. A single reach of
+    # the longest edge anywhere made every ball ~15x larger than it needs to be where a
+    # stretched facet or two lie on the surface.
+    long = longest > _LONG_EDGE * np.median(longest)
     reach = np.asarray(bound, dtype=np.float64)
-    reach = reach + np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2).max()
-    near = cKDTree(points).query_ball_point(x, reach)
-    count = np.fromiter(map(len, near), dtype=np.int64, count=len(near))
-    hit = sp.csr_matrix(
-        (
-            np.ones(count.sum()),
-            np.concatenate([*near, []]).astype(np.int64),
-            np.r_[0, count.cumsum()],
-        ),
-        shape=(len(x), len(points)),
-    )
-    incident = sp.csr_matrix(
-        (np.ones(faces.size), (faces.ravel(), np.repeat(np.arange(len(faces)), 3))),
-        shape=(len(points), len(faces)),
-    )
-    pairs = (hit @ incident).tocsr()  # (q, f): the candidate faces of each point, by row
+    pairs = _faces_near(points, faces, ~long, x, reach + longest[~long].max(initial=0.0))
+    if long.any():
+        pairs = pairs + _faces_near(points, faces, long, x, reach + longest[long].max())
+    pairs = pairs.tocsr()  # (q, f): the candidate faces of each point, by row
     pairs.sort_indices()
     row = np.repeat(np.arange(len(x)), np.diff(pairs.indptr))
     if (np.diff(pairs.indptr) == 0).any():
@@ -172,6 +168,28 @@ def distance_within(
     _, sq, _ = _closest(np.ascontiguousarray(x[row].T), t[0], t[1], t[2])
     take = _nearest_candidates(row, pairs.indices, sq)
     return np.sqrt(sq[take]), pairs.indices[take]
+
+
+def _faces_near(points, faces, which, x, reach) -> sp.csr_matrix:
+    """(q, f) nonzero where face ``f`` is one of ``which (f,) bool`` and has a corner within
+    ``reach (q,)`` of ``x[q]``."""
+    used = np.unique(faces[which])
+    near = cKDTree(points[used]).query_ball_point(x, reach)
+    count = np.fromiter(map(len, near), dtype=np.int64, count=len(near))
+    hit = sp.csr_matrix(
+        (
+            np.ones(count.sum()),
+            used[np.concatenate([*near, []]).astype(np.int64)],
+            np.r_[0, count.cumsum()],
+        ),
+        shape=(len(x), len(points)),
+    )
+    f = np.flatnonzero(which)
+    incident = sp.csr_matrix(
+        (np.ones(3 * len(f)), (faces[f].ravel(), np.repeat(f, 3))),
+        shape=(len(points), len(faces)),
+    )
+    return hit @ incident
 
 
 def _nearest_candidates(query: np.ndarray, cand: np.ndarray, d2: np.ndarray) -> np.ndarray:
