@@ -416,9 +416,13 @@ def _cover(x, faces, region, held, target: Target, parts: _Regions, rounds: int)
             for k in np.unique(region[w]):
                 sel = w[region[w] == k]
                 trial[sel] = parts.project(k)(trial[sel])
-            bad = _folded(trial, faces, x) | (triangle_quality(trial[faces]) < _COVER_QUALITY)
+            # Only the facets around this step's moves can have changed.
+            moving = np.zeros(len(x), bool)
+            moving[w] = True
+            near = faces[moving[faces].any(axis=1)]
+            bad = _folded(trial, near, x) | (triangle_quality(trial[near]) < _COVER_QUALITY)
             undo = np.zeros(len(x), bool)
-            undo[faces[bad].ravel()] = True
+            undo[near[bad].ravel()] = True
             pending &= undo[v]
             trial[v[pending]] = x[v[pending]]
             if not pending.any():
@@ -484,13 +488,18 @@ def _undo_turned_over(x, before, faces, parts: _Regions) -> np.ndarray:
     t = np.flatnonzero(moved[faces].any(axis=1))
     was = _against(before, faces[t], parts)
     floor = np.minimum(triangle_quality(before[faces[t]]), _COVER_QUALITY)
-    while len(t):
-        harmed = (_against(x, faces[t], parts) & ~was) | (triangle_quality(x[faces[t]]) < floor)
-        v = faces[t[harmed]].ravel()
+    look = np.arange(len(t))  # the facets of t whose corners changed since the last look
+    while len(look):
+        f = faces[t[look]]
+        harmed = (_against(x, f, parts) & ~was[look]) | (triangle_quality(x[f]) < floor[look])
+        v = f[harmed].ravel()
         v = v[(x[v] != before[v]).any(axis=1)]
         if not len(v):
             break
         x[v] = before[v]
+        undone = np.zeros(len(x), bool)
+        undone[v] = True
+        look = np.flatnonzero(undone[faces[t]].any(axis=1))
     return x
 
 
