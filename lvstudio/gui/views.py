@@ -537,7 +537,7 @@ class FieldView(View3D):
             outline_translation=False,
             interaction_event="end",
         )
-        self._widget.Off()
+        self._enable_widget(False)
         self.set_hint("Background fields appear here while a fit runs")
 
     @property
@@ -545,7 +545,7 @@ class FieldView(View3D):
         return self.field_box.currentData()
 
     def clear(self) -> None:
-        self._widget.Off()  # kept, and placed again on the next grid
+        self._enable_widget(False)  # kept, and placed again on the next grid
         self.grid_image = None
         self._grid_meta = None
         self._fields = {}
@@ -624,8 +624,21 @@ class FieldView(View3D):
         self._widget.PlaceWidget(self.grid_image.bounds)
         self._widget.SetOrigin(*self.origin)
         self._widget.SetNormal(*self.normal)
-        self._widget.On()
+        self._enable_widget(True)
         self.plane_changed.emit(self.origin.copy(), self.normal.copy())
+
+    def _enable_widget(self, on: bool) -> None:
+        """Show or hide the plane widget without the render a VTK widget does when (dis)abled.
+
+        The view is rendered from the queue anyway; that extra render ran inside the sync pass
+        of a run's first grid (the pass took 30-45 ms, and the frame was composed right after).
+        """
+        iren = self.plotter.iren.interactor
+        iren.EnableRenderOff()
+        try:
+            self._widget.SetEnabled(on)
+        finally:
+            iren.EnableRenderOn()
 
     def _draw_plane(self) -> None:
         p = self.plotter
