@@ -1,9 +1,10 @@
 """The 3D views: the heart and its selection, the background fields, the deforming template.
 
 Each view is a titled frame around a ``pyvistaqt.QtInteractor``. Views never render on their
-own: they ask a shared :class:`RenderQueue`, which renders one view per pass of the event loop,
-so that a burst of updates from a run costs one render per view and input, timers and the
-worker poll run between renders. The views share one camera (:class:`CameraLink`).
+own: they ask a shared :class:`RenderQueue`, which renders one view per pass of the event loop
+and shows the new frame on screen in a later pass, so that a burst of updates from a run costs
+one render per view and input, timers and the worker poll run between renders. The views share
+one camera (:class:`CameraLink`).
 """
 
 from __future__ import annotations
@@ -55,12 +56,20 @@ class RenderQueue(QtCore.QObject):
     Between two renders the queue waits :data:`RENDER_GAP_MS`, so timers and input that came
     due during a render run first; a view is re-rendered at most every ``view.min_frame_ms``
     (a run streams steps faster than the views need to follow).
+
+    A render and the showing of its frame are two passes too. Rendering a view only draws into
+    VTK's framebuffer; Qt then composes the view's window and sends it to the X server when it
+    handles the update request the render posted, which it does before the timers due in the
+    meantime. Under load the two took 50-90 and 35-80 ms, back to back: a timer waited up to
+    140 ms. So the queue renders with the view's updates off and turns them back on (which
+    shows the frame) from a zero timer, after the timers that came due during the render.
     """
 
     def __init__(self, parent=None):
         super().__init__(parent)
         self._pending: dict[View3D, None] = {}
         self._last: dict[View3D, float] = {}
+        self._unshown: View3D | None = None  # rendered, its frame not on screen yet
         self._timer = QtCore.QTimer(self)
         self._timer.setSingleShot(True)
         self._timer.timeout.connect(self._next)
@@ -71,25 +80,41 @@ class RenderQueue(QtCore.QObject):
             self._timer.start(0)
 
     def _next(self) -> None:
-        if not self._pending:
-            return
-        now = time.perf_counter()
-        ready = [v for v in self._pending if now - self._last.get(v, -1e9) >= v.min_frame_ms / 1e3]
-        if ready:
-            view = ready[0]
-            if view._dirty:
-                # Update the scene in this pass, render it in the next one: each pass stays
-                # short, and the timers due in between run.
-                view.sync()
-            else:
-                del self._pending[view]
-                view.render_now()
-                self._last[view] = time.perf_counter()
-        if self._pending:
+        if self._unshown is not None:
+            self._show()
+        elif self._pending:
+            self._step()
+        if self._unshown is not None:
+            self._timer.start(0)  # show the frame once the timers due by now have run
+        elif self._pending:
             self._timer.start(RENDER_GAP_MS)
 
+    def _step(self) -> None:
+        now = time.perf_counter()
+        ready = [v for v in self._pending if now - self._last.get(v, -1e9) >= v.min_frame_ms / 1e3]
+        if not ready:
+            return
+        view = ready[0]
+        if view._dirty:
+            # Update the scene in this pass, render it in the next one: each pass stays
+            # short, and the timers due in between run.
+            view.sync()
+            return
+        del self._pending[view]
+        view.plotter.setUpdatesEnabled(False)  # the render posts no repaint (see the class)
+        self._unshown = view
+        view.render_now()
+        self._last[view] = time.perf_counter()
+
+    def _show(self) -> None:
+        """Put the last rendered frame on screen (re-enabling updates repaints the view)."""
+        view, self._unshown = self._unshown, None
+        view.plotter.setUpdatesEnabled(True)
+
     def flush(self) -> None:
-        """Render everything pending now (before a screenshot)."""
+        """Render everything pending now and show it (before a screenshot)."""
+        if self._unshown is not None:
+            self._show()
         while self._pending:
             view = next(iter(self._pending))
             del self._pending[view]
@@ -100,10 +125,13 @@ class RenderQueue(QtCore.QObject):
         """Drop what is pending and render nothing more (the window is closing)."""
         self._pending.clear()
         self._timer.stop()
+        if self._unshown is not None:
+            self._show()
 
     @property
     def idle(self) -> bool:
-        return not self._pending
+        """Nothing left to render or to show."""
+        return not self._pending and self._unshown is None
 
 
 class Interactor(QtInteractor):

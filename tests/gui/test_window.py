@@ -341,3 +341,29 @@ def test_a_closed_window_ignores_updates_still_queued_for_its_views(window):
     window.mesh.set_fit_error(np.ones(4))  # a message that arrives after the close
     wait(0.2)
     assert window.queue.idle
+
+
+def test_the_queue_shows_a_rendered_frame_only_after_the_timers_due_meanwhile(window):
+    # A render and the composition of its frame ran back to back, and under load a timer
+    # waited for both (up to 140 ms); the queue now shows the frame from a later pass.
+    settle(window)
+    view, order = window.heart, []
+    render_now, enable = view.render_now, view.plotter.setUpdatesEnabled
+
+    def slow_render():
+        QtCore.QTimer.singleShot(0, lambda: order.append("timer"))  # due during the render
+        render_now()
+        order.append("render")
+
+    def set_updates_enabled(on):
+        if on:
+            order.append("shown")
+        enable(on)
+
+    view.render_now = slow_render
+    view.plotter.setUpdatesEnabled = set_updates_enabled
+    view.request_render()
+    wait(0.2)
+    assert window.queue.idle
+    assert order == ["render", "timer", "shown"]
+    assert view.plotter.updatesEnabled()
