@@ -735,14 +735,19 @@ class MeshView(View3D):
         self.normal = np.array([1.0, 0.0, 0.0])
         self._kept = np.zeros(0, dtype=np.int64)
         self._target = None
+        #: The cells shown (those the cut keeps), with the data they are coloured by.
         self.grid: pv.UnstructuredGrid | None = None
+        # What is drawn: the surface of ``grid``, whose points a step updates in place (see
+        # sync), and the cell of ``grid`` behind each of its triangles.
+        self._surface: pv.PolyData | None = None
+        self._face_cell = np.zeros(0, dtype=np.int64)
         self._shown = ""
         self._plane_set = False
         self.set_hint("The template appears here when a fit starts")
 
     def clear(self) -> None:
         self.points = self.tets = self.quality = self.fit_error = None
-        self.grid = None
+        self.grid = self._surface = None
         self._target = None
         self._shown = ""
         self._plane_set = False
@@ -803,10 +808,21 @@ class MeshView(View3D):
                 else:
                     self._kept = np.arange(len(self.tets))
                 self.grid = scene.tet_grid(self.points, self.tets[self._kept])
+                # Drawing the grid itself had VTK extract its surface at every render after
+                # a step (a third of the mesh view's render); the cut's surface only changes
+                # with the cells kept.
+                faces, self._face_cell = scene.boundary_faces(self.tets[self._kept])
+                surface = scene.triangles(self.points, faces)
+                if self._surface is None:
+                    self._surface = surface
+                else:
+                    # In place: the drawn actor and its scalar bar stay (re-adding them made
+                    # a moved cut cost 45-55 ms under load).
+                    self._surface.copy_from(surface)
                 self._show_hint("")
-                self._shown = ""
             elif "points" in d:
                 self.grid.points = self.points
+                self._surface.points = self.points
             self._colour()
         d.clear()
 
@@ -814,6 +830,7 @@ class MeshView(View3D):
         name = self.colour
         if name == "fit error":
             self.grid.point_data["fit error"] = self.fit_error
+            self._surface.point_data["fit error"] = self.fit_error
             # From 0, and at least 1 % of the mesh's size: a fit to round-off looks uniform
             # instead of showing its noise at full contrast.
             floor = 0.01 * float(np.linalg.norm(np.ptp(self.points, axis=0)))
@@ -821,12 +838,13 @@ class MeshView(View3D):
         else:
             q = self.quality[self._kept] if self.quality is not None else np.ones(len(self._kept))
             self.grid.cell_data["quality"] = q
+            self._surface.cell_data["quality"] = q[self._face_cell]
             clim, cmap = (0.0, 1.0), QUALITY_CMAP
         if self._shown != name:
             _remove_scalar_bars(self.plotter)
             draw(
                 self.plotter,
-                self.grid,
+                self._surface,
                 "mesh",
                 scalars=name,
                 cmap=cmap,
