@@ -573,18 +573,27 @@ class FieldView(View3D):
         return self.field_box.currentData()
 
     def clear(self) -> None:
-        self._enable_widget(False)  # kept, and placed again on the next grid
+        """Forget the last run; its actors go in the next :meth:`sync`.
+
+        Removing them here cost 10-13 ms per view in start_fit, the key press of F5, which
+        the window's repaint follows in the same pass of the event loop.
+        """
         self.grid_image = None
         self._grid_meta = None
         self._fields = {}
         self._target = self._template = None
+        self._dirty.clear()  # the last run's pending updates
+        self._defer("clear")
+        self.set_hint("Background fields appear here while a fit runs")
+
+    def _remove_run(self) -> None:
+        """Remove what the last run drew (see :meth:`clear`)."""
+        self._enable_widget(False)  # kept, and placed again on the next grid
         for cut in self._cuts.values():
             cut.copy_from(pv.PolyData())
         for name in ("slice", "arrows", "target"):
             self.plotter.remove_actor(name, render=False)
         _remove_scalar_bars(self.plotter)
-        self._dirty.clear()
-        self.set_hint("Background fields appear here while a fit runs")
 
     def set_target(self, points: np.ndarray, faces: np.ndarray) -> None:
         self._target = scene.triangles(points, faces)
@@ -624,6 +633,8 @@ class FieldView(View3D):
 
     def sync(self) -> None:
         d = self._dirty
+        if "clear" in d:
+            self._remove_run()
         if "grid" in d and self._grid_meta is not None:
             self._build_grid(*self._grid_meta)
             d |= {"field", "plane"}
