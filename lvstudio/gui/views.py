@@ -1,9 +1,10 @@
 """The 3D views: the heart and its selection, the background fields, the deforming template.
 
 Each view is a titled frame around a ``pyvistaqt.QtInteractor``. Views never render on their
-own: they ask a shared :class:`RenderQueue`, which renders one view per pass of the event loop,
-so that a burst of updates from a run costs one render per view and input, timers and the
-worker poll run between renders. The views share one camera (:class:`CameraLink`).
+own: they ask a shared :class:`RenderQueue`, which renders one view per pass of the event loop
+and shows the new frame on screen in a later pass, so that a burst of updates from a run costs
+one render per view and input, timers and the worker poll run between renders. The views share
+one camera (:class:`CameraLink`).
 """
 
 from __future__ import annotations
@@ -55,12 +56,20 @@ class RenderQueue(QtCore.QObject):
     Between two renders the queue waits :data:`RENDER_GAP_MS`, so timers and input that came
     due during a render run first; a view is re-rendered at most every ``view.min_frame_ms``
     (a run streams steps faster than the views need to follow).
+
+    A render and the showing of its frame are two passes too. Rendering a view only draws into
+    VTK's framebuffer; Qt then composes the view's window and sends it to the X server when it
+    handles the update request the render posted, which it does before the timers due in the
+    meantime. Under load the two took 50-90 and 35-80 ms, back to back: a timer waited up to
+    140 ms. So the queue renders with the view's updates off and turns them back on (which
+    shows the frame) from a zero timer, after the timers that came due during the render.
     """
 
     def __init__(self, parent=None):
         super().__init__(parent)
         self._pending: dict[View3D, None] = {}
         self._last: dict[View3D, float] = {}
+        self._unshown: View3D | None = None  # rendered, its frame not on screen yet
         self._timer = QtCore.QTimer(self)
         self._timer.setSingleShot(True)
         self._timer.timeout.connect(self._next)
@@ -71,25 +80,41 @@ class RenderQueue(QtCore.QObject):
             self._timer.start(0)
 
     def _next(self) -> None:
-        if not self._pending:
-            return
-        now = time.perf_counter()
-        ready = [v for v in self._pending if now - self._last.get(v, -1e9) >= v.min_frame_ms / 1e3]
-        if ready:
-            view = ready[0]
-            if view._dirty:
-                # Update the scene in this pass, render it in the next one: each pass stays
-                # short, and the timers due in between run.
-                view.sync()
-            else:
-                del self._pending[view]
-                view.render_now()
-                self._last[view] = time.perf_counter()
-        if self._pending:
+        if self._unshown is not None:
+            self._show()
+        elif self._pending:
+            self._step()
+        if self._unshown is not None:
+            self._timer.start(0)  # show the frame once the timers due by now have run
+        elif self._pending:
             self._timer.start(RENDER_GAP_MS)
 
+    def _step(self) -> None:
+        now = time.perf_counter()
+        ready = [v for v in self._pending if now - self._last.get(v, -1e9) >= v.min_frame_ms / 1e3]
+        if not ready:
+            return
+        view = ready[0]
+        if view._dirty:
+            # Update the scene in this pass, render it in the next one: each pass stays
+            # short, and the timers due in between run.
+            view.sync()
+            return
+        del self._pending[view]
+        view.plotter.setUpdatesEnabled(False)  # the render posts no repaint (see the class)
+        self._unshown = view
+        view.render_now()
+        self._last[view] = time.perf_counter()
+
+    def _show(self) -> None:
+        """Put the last rendered frame on screen (re-enabling updates repaints the view)."""
+        view, self._unshown = self._unshown, None
+        view.plotter.setUpdatesEnabled(True)
+
     def flush(self) -> None:
-        """Render everything pending now (before a screenshot)."""
+        """Render everything pending now and show it (before a screenshot)."""
+        if self._unshown is not None:
+            self._show()
         while self._pending:
             view = next(iter(self._pending))
             del self._pending[view]
@@ -100,10 +125,13 @@ class RenderQueue(QtCore.QObject):
         """Drop what is pending and render nothing more (the window is closing)."""
         self._pending.clear()
         self._timer.stop()
+        if self._unshown is not None:
+            self._show()
 
     @property
     def idle(self) -> bool:
-        return not self._pending
+        """Nothing left to render or to show."""
+        return not self._pending and self._unshown is None
 
 
 class Interactor(QtInteractor):
@@ -537,7 +565,7 @@ class FieldView(View3D):
             outline_translation=False,
             interaction_event="end",
         )
-        self._widget.Off()
+        self._enable_widget(False)
         self.set_hint("Background fields appear here while a fit runs")
 
     @property
@@ -545,18 +573,27 @@ class FieldView(View3D):
         return self.field_box.currentData()
 
     def clear(self) -> None:
-        self._widget.Off()  # kept, and placed again on the next grid
+        """Forget the last run; its actors go in the next :meth:`sync`.
+
+        Removing them here cost 10-13 ms per view in start_fit, the key press of F5, which
+        the window's repaint follows in the same pass of the event loop.
+        """
         self.grid_image = None
         self._grid_meta = None
         self._fields = {}
         self._target = self._template = None
+        self._dirty.clear()  # the last run's pending updates
+        self._defer("clear")
+        self.set_hint("Background fields appear here while a fit runs")
+
+    def _remove_run(self) -> None:
+        """Remove what the last run drew (see :meth:`clear`)."""
+        self._enable_widget(False)  # kept, and placed again on the next grid
         for cut in self._cuts.values():
             cut.copy_from(pv.PolyData())
         for name in ("slice", "arrows", "target"):
             self.plotter.remove_actor(name, render=False)
         _remove_scalar_bars(self.plotter)
-        self._dirty.clear()
-        self.set_hint("Background fields appear here while a fit runs")
 
     def set_target(self, points: np.ndarray, faces: np.ndarray) -> None:
         self._target = scene.triangles(points, faces)
@@ -596,6 +633,8 @@ class FieldView(View3D):
 
     def sync(self) -> None:
         d = self._dirty
+        if "clear" in d:
+            self._remove_run()
         if "grid" in d and self._grid_meta is not None:
             self._build_grid(*self._grid_meta)
             d |= {"field", "plane"}
@@ -624,8 +663,21 @@ class FieldView(View3D):
         self._widget.PlaceWidget(self.grid_image.bounds)
         self._widget.SetOrigin(*self.origin)
         self._widget.SetNormal(*self.normal)
-        self._widget.On()
+        self._enable_widget(True)
         self.plane_changed.emit(self.origin.copy(), self.normal.copy())
+
+    def _enable_widget(self, on: bool) -> None:
+        """Show or hide the plane widget without the render a VTK widget does when (dis)abled.
+
+        The view is rendered from the queue anyway; that extra render ran inside the sync pass
+        of a run's first grid (the pass took 30-45 ms, and the frame was composed right after).
+        """
+        iren = self.plotter.iren.interactor
+        iren.EnableRenderOff()
+        try:
+            self._widget.SetEnabled(on)
+        finally:
+            iren.EnableRenderOn()
 
     def _draw_plane(self) -> None:
         p = self.plotter
@@ -694,14 +746,19 @@ class MeshView(View3D):
         self.normal = np.array([1.0, 0.0, 0.0])
         self._kept = np.zeros(0, dtype=np.int64)
         self._target = None
+        #: The cells shown (those the cut keeps), with the data they are coloured by.
         self.grid: pv.UnstructuredGrid | None = None
+        # What is drawn: the surface of ``grid``, whose points a step updates in place (see
+        # sync), and the cell of ``grid`` behind each of its triangles.
+        self._surface: pv.PolyData | None = None
+        self._face_cell = np.zeros(0, dtype=np.int64)
         self._shown = ""
         self._plane_set = False
         self.set_hint("The template appears here when a fit starts")
 
     def clear(self) -> None:
         self.points = self.tets = self.quality = self.fit_error = None
-        self.grid = None
+        self.grid = self._surface = None
         self._target = None
         self._shown = ""
         self._plane_set = False
@@ -762,10 +819,21 @@ class MeshView(View3D):
                 else:
                     self._kept = np.arange(len(self.tets))
                 self.grid = scene.tet_grid(self.points, self.tets[self._kept])
+                # Drawing the grid itself had VTK extract its surface at every render after
+                # a step (a third of the mesh view's render); the cut's surface only changes
+                # with the cells kept.
+                faces, self._face_cell = scene.boundary_faces(self.tets[self._kept])
+                surface = scene.triangles(self.points, faces)
+                if self._surface is None:
+                    self._surface = surface
+                else:
+                    # In place: the drawn actor and its scalar bar stay (re-adding them made
+                    # a moved cut cost 45-55 ms under load).
+                    self._surface.copy_from(surface)
                 self._show_hint("")
-                self._shown = ""
             elif "points" in d:
                 self.grid.points = self.points
+                self._surface.points = self.points
             self._colour()
         d.clear()
 
@@ -773,6 +841,7 @@ class MeshView(View3D):
         name = self.colour
         if name == "fit error":
             self.grid.point_data["fit error"] = self.fit_error
+            self._surface.point_data["fit error"] = self.fit_error
             # From 0, and at least 1 % of the mesh's size: a fit to round-off looks uniform
             # instead of showing its noise at full contrast.
             floor = 0.01 * float(np.linalg.norm(np.ptp(self.points, axis=0)))
@@ -780,12 +849,13 @@ class MeshView(View3D):
         else:
             q = self.quality[self._kept] if self.quality is not None else np.ones(len(self._kept))
             self.grid.cell_data["quality"] = q
+            self._surface.cell_data["quality"] = q[self._face_cell]
             clim, cmap = (0.0, 1.0), QUALITY_CMAP
         if self._shown != name:
             _remove_scalar_bars(self.plotter)
             draw(
                 self.plotter,
-                self.grid,
+                self._surface,
                 "mesh",
                 scalars=name,
                 cmap=cmap,
