@@ -64,9 +64,16 @@ class SPDSolver:
             B = near_nullspace if near_nullspace is not None else np.ones((n, 1))
             # Local Jacobi weighting instead of pyamg's default spectral-radius estimate,
             # which starts from a random vector: same CG iterations, faster setup, and the
-            # same result on every run.
+            # same result on every run. The coarsest level is solved by a sparse LU, so
+            # coarsening stops where a direct solve is cheap: at 27.6k one level earlier
+            # (915 rows), which skips a level whose weighting took 38 ms of a 65 ms setup
+            # (scipy sums the duplicates of a block matrix's abs() in a Python loop).
             ml = pyamg.smoothed_aggregation_solver(
-                self.A, B=B, max_coarse=500, smooth=("jacobi", {"weighting": "local"})
+                self.A,
+                B=B,
+                max_coarse=TOL.direct_solver_max_unknowns,
+                coarse_solver="splu",
+                smooth=("jacobi", {"weighting": "local"}),
             )
             self._M = ml.aspreconditioner(cycle="V")
 
