@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from .tetmesh import TetMesh, barycentric_gradients
+from .tetmesh import TetMesh, barycentric_gradients, unique_rows
 
 
 @dataclass(frozen=True, eq=False)
@@ -71,7 +71,8 @@ class _Pattern:
         ia, ib = np.triu_indices(k, 1)
         a, b = dofs[:, ia].ravel(), dofs[:, ib].ravel()
         lo, hi = np.minimum(a, b), np.maximum(a, b)
-        pairs, pair_of = _first_of_each(lo * n + hi)  # pair_of: (m * k(k-1)/2,) into pairs
+        pairs, pair_of = unique_rows((lo * n + hi)[:, None], return_inverse=True)
+        pairs, pair_of = pairs[:, 0], pair_of.ravel()  # pair_of: (m * k(k-1)/2,) into pairs
         is_off = pairs // n != pairs % n  # a cell that repeats a dof adds to the diagonal
         off = pairs[is_off]
         used = np.flatnonzero(np.bincount(dofs.ravel(), minlength=n))
@@ -102,18 +103,6 @@ class _Pattern:
     def matrix(self, local: np.ndarray) -> sp.csr_matrix:
         data = np.bincount(self.slot, local.ravel(), minlength=len(self.indices))
         return sp.csr_matrix((data, self.indices, self.indptr), shape=(self.n, self.n))
-
-
-def _first_of_each(key: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``(sorted distinct keys, index of each key among them)``: ``np.unique`` with
-    ``return_inverse``, by one stable argsort (``np.unique`` is ~2x slower here)."""
-    order = np.argsort(key, kind="stable")
-    sk = key[order]
-    first = np.ones(len(sk), dtype=bool)
-    first[1:] = sk[1:] != sk[:-1]
-    inverse = np.zeros(len(key), dtype=np.int64)
-    inverse[order] = np.cumsum(first) - 1
-    return sk[first], inverse
 
 
 _PATTERNS: dict[tuple[int, int, int], tuple[weakref.ref, _Pattern]] = {}

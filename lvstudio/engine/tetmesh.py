@@ -220,9 +220,16 @@ def all_faces(tets: np.ndarray) -> np.ndarray:
 def boundary_facets(tets: np.ndarray) -> np.ndarray:
     """(b, 3) int64: faces of exactly one cell, outward for positively oriented cells."""
     faces = all_faces(tets)
-    key = np.sort(faces, axis=1)
-    _, inverse, counts = unique_rows(key, return_inverse=True, return_counts=True)
-    return frozen(faces[counts[inverse.ravel()] == 1])
+    return frozen(faces[single_faces(faces)])
+
+
+def single_faces(faces: np.ndarray) -> np.ndarray:
+    """(b,) int64, ascending: the rows of ``faces`` (:func:`all_faces`) that no other row
+    repeats, in any vertex order; row ``i`` is a face of cell ``i // 4``."""
+    _, inverse, counts = unique_rows(
+        np.sort(faces, axis=1), return_inverse=True, return_counts=True
+    )
+    return np.flatnonzero(counts[inverse.ravel()] == 1)
 
 
 def unique_edges(tets: np.ndarray) -> np.ndarray:
@@ -257,8 +264,9 @@ def unique_rows(
     key = np.zeros(len(rows), dtype=np.int64)
     for j in range(rows.shape[1]):
         key = key * base + rows[:, j]
-    # A stable sort makes the index of each key its first occurrence, as np.unique's is.
-    order = np.argsort(key, kind="stable" if return_index else None) if any(flags) else None
+    # A stable sort makes the index of each key its first occurrence, as np.unique's is; it is
+    # also the faster one on mesh keys, which come partly sorted (2.3M entries: 0.13 vs 0.25 s).
+    order = np.argsort(key, kind="stable") if any(flags) else None
     sk = key[order] if order is not None else np.sort(key)
     first = np.r_[True, sk[1:] != sk[:-1]] if len(sk) else np.zeros(0, dtype=bool)
     keys = sk[first]

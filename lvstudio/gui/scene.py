@@ -10,6 +10,8 @@ from __future__ import annotations
 import numpy as np
 import pyvista as pv
 
+from lvstudio.engine.tetmesh import all_faces, single_faces
+
 #: Colours (hex) shared by the views, chosen to stay distinct for colour-blind readers.
 COLOURS = {
     "context": "#c9c3b8",
@@ -118,27 +120,13 @@ def tet_grid(points: np.ndarray, tets: np.ndarray) -> pv.UnstructuredGrid:
     return pv.UnstructuredGrid({pv.CellType.TETRA: tets}, np.asarray(points, float))
 
 
-#: The faces of a tetrahedron ``(a, b, c, d)``, as vertex positions, outward if it is positive.
-TET_FACES = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]])
-
-
 def boundary_faces(tets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The triangles of ``tets (c, 4)`` that belong to one tetrahedron only (its surface).
 
     Returns ``(faces (f, 3), cell (f,))``: vertex ids, and the tetrahedron of each face.
     """
-    tets = np.asarray(tets, dtype=np.int64)
-    faces = tets[:, TET_FACES].reshape(-1, 3)
-    # One integer per face (its sorted vertex ids in base n): np.unique over rows (axis=0)
-    # sorts them as opaque records: 30 ms for the 18k cells of the 3.8k template, 2 ms here.
-    n = int(tets.max(initial=0)) + 1
-    s = np.sort(faces, axis=1)
-    if n < 2**21:
-        keys = (s[:, 0] * n + s[:, 1]) * n + s[:, 2]
-    else:  # the keys would overflow int64
-        keys = np.unique(s, axis=0, return_inverse=True)[1].ravel()
-    _, first, count = np.unique(keys, return_index=True, return_counts=True)
-    once = np.sort(first[count == 1])
+    faces = all_faces(np.asarray(tets, dtype=np.int64))
+    once = single_faces(faces)
     return faces[once], once // 4
 
 
