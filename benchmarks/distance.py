@@ -6,7 +6,8 @@ and the GVF (steady and the thesis's pseudo-time stepping) on the same backgroun
 Distance rows: our :class:`SurfaceDistance` against ``trimesh.proximity.closest_point`` on the
 same points in the same run (build time included in ours), the largest difference between the
 two distances, and at the 20 points where they differ most, each one's error against the
-all-triangles minimum. The banded row compares with our own exact distance where it is exact.
+all-triangles minimum. Ours is libigl's bounding-box tree plus our closest-point routine; libigl
+runs a query of 10k points or more on every core, so the CPU times below count all of them.
 Field rows: the Eikonal's error against the exact distance, the GVF's setup and solve times,
 and how far pseudo-time stepping lands from the steady solve. BLAS threads fight over the 2
 cores here: run with ``OMP_NUM_THREADS=1`` for stable field times. Times are CPU seconds
@@ -59,7 +60,7 @@ def clock(fn):
     return out, time.process_time() - t
 
 
-def distance_rows(surface: Surface, cases: dict[str, np.ndarray], band: float) -> list[tuple]:
+def distance_rows(surface: Surface, cases: dict[str, np.ndarray]) -> list[tuple]:
     ref = trimesh.Trimesh(surface.points, surface.faces, process=False)
     dist, build = clock(lambda: SurfaceDistance(surface))
     rows = []
@@ -73,13 +74,6 @@ def distance_rows(surface: Surface, cases: dict[str, np.ndarray], band: float) -
         errs = (np.abs(ours.distance[worst] - truth).max(), np.abs(d_ref[worst] - truth).max())
         speed = t_ref / (t_ours + build)
         rows.append((name, len(x), t_ours + build, t_ref, speed, np.abs(diff).max(), *errs))
-        if name.startswith("background"):
-            banded, t_band = clock(lambda x=x: dist.query(x, band=band))
-            inside = banded.exact
-            diff = np.abs(banded.distance[inside] - ours.distance[inside]).max()
-            label = f"  the same, band {band:.3g} ({inside.mean():.0%} exact)"
-            speed = t_ref / (t_band + build)
-            rows.append((label, len(x), t_band + build, t_ref, speed, diff, np.nan, np.nan))
     return rows
 
 
@@ -156,7 +150,7 @@ def main() -> None:
         f"{'case':56s} {'points':>7s} {'ours s':>7s} {'trimesh s':>9s} {'speed-up':>8s} "
         f"{'max |diff|':>10s}  error of ours / trimesh at the 20 worst"
     )
-    for name, n, ours, ref, speed, diff, e_ours, e_ref in distance_rows(surface, cases, 6 * sigma):
+    for name, n, ours, ref, speed, diff, e_ours, e_ref in distance_rows(surface, cases):
         print(
             f"{name:56s} {n:7d} {ours:7.3f} {ref:9.2f} {speed:7.0f}x {diff:10.2e}"
             f"  {e_ours:.1e} / {e_ref:.1e}"

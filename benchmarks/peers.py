@@ -39,7 +39,12 @@ GMSH_ALGORITHMS = {"delaunay": 1, "hxt": 10}
 TETGEN_QUALITY = "pq1.2/10"
 #: Thread settings a benchmark can run every process with.
 THREADS = {
-    "1": {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"},
+    "1": {
+        "OMP_NUM_THREADS": "1",
+        "OPENBLAS_NUM_THREADS": "1",
+        "MKL_NUM_THREADS": "1",
+        "IGL_NUM_THREADS": "1",  # libigl's distance queries of 10k points or more
+    },
     "default": {},
 }
 
@@ -308,7 +313,7 @@ def add_common_args(p: argparse.ArgumentParser) -> None:
         "--threads",
         choices=THREADS,
         default="1",
-        help="BLAS/OpenMP threads of every process: 1 (default) or the machine's default",
+        help="BLAS/OpenMP/libigl threads of every process: 1 (default) or the machine's default",
     )
     p.add_argument("--tol", type=float, default=0.05, help="vertex-count tolerance of the peers")
     p.add_argument(

@@ -8,7 +8,6 @@ import pytest
 import trimesh
 from scipy.optimize import brentq
 
-from lvstudio.engine import distance
 from lvstudio.engine.distance import SurfaceDistance, closest_point_on_triangles, distance_within
 from lvstudio.engine.errors import InputError
 from lvstudio.engine.surface import Surface
@@ -107,7 +106,6 @@ def test_exact_against_brute_force_on_every_kind_of_point():
     ref = brute_force(s, x)
     scale = np.maximum(1.0, np.linalg.norm(x, axis=1))
     assert np.max(np.abs(r.distance - ref) / scale) < 1e-13
-    assert r.exact.all()
     # The reported point is on the reported face, at the reported distance.
     c, d2 = closest_point_on_triangles(x, s.triangles[r.face])
     np.testing.assert_allclose(c, r.closest, atol=1e-12 * scale.max())
@@ -145,7 +143,7 @@ def test_gap_to_the_analytic_ellipsoid_falls_like_h_squared():
     assert 1.8 < order < 2.2, (gaps, sizes, order)
 
 
-def test_oversized_triangles_are_split_and_stay_exact():
+def test_an_oversized_triangle_beside_a_fine_patch_stays_exact():
     # A finely triangulated square plus one huge triangle (a valve cap's fan, say).
     n = 20
     ij = np.stack(np.meshgrid(np.arange(n + 1), np.arange(n + 1), indexing="ij"), -1)
@@ -159,38 +157,32 @@ def test_oversized_triangles_are_split_and_stay_exact():
         np.concatenate([pts, big]),
         np.concatenate([small, [[len(pts), len(pts) + 1, len(pts) + 2]]]),
     )
-    sd = SurfaceDistance(s)
-    assert sd.max_radius < 0.2  # the big triangle (radius ~3.5) was split
     x = np.random.default_rng(6).uniform(-3, 4, (300, 3))
-    r = sd.query(x)
+    r = SurfaceDistance(s).query(x)
     np.testing.assert_allclose(r.distance, brute_force(s, x), rtol=1e-12, atol=1e-14)
     assert np.all((r.face == s.n_faces - 1) == np.isclose(r.closest[:, 2], 0.5))
 
 
-@pytest.mark.parametrize("amplitude", [0.0, 0.02, 0.3])
-def test_a_moved_surface_is_measured_exactly_with_the_refitted_hierarchy(amplitude):
-    # Its vertices jittered by up to ~a third of the sphere's radius, plus one oversized
-    # triangle (split into sub-triangles that must move with it).
-    e = ellipsoid(3)
-    big = np.array([[-2.0, -2, 1.5], [3, -2, 1.5], [0.5, 4, 1.5]])
+def test_degenerate_faces_in_a_surface_are_measured_as_their_segments():
+    # A sphere plus a zero-area sliver (three collinear corners) and a face that repeats a
+    # corner, both far from the sphere: the nearest point on either is on its long segment.
+    e = ellipsoid(2)
+    line = np.array([[3.0, 0.0, 0.0], [4.0, 0.0, 0.0], [5.0, 0.0, 0.0]])
+    k = e.n_points
     s = Surface(
-        np.concatenate([e.points, big]), np.concatenate([e.faces, [e.n_points + np.arange(3)]])
+        np.concatenate([e.points, line, [[3.0, 2.0, 0.0], [5.0, 2.0, 0.0]]]),
+        np.concatenate([e.faces, [[k, k + 1, k + 2], [k + 3, k + 4, k + 4]]]),
     )
-    rng = np.random.default_rng(8)
-    moved = s.points + amplitude * rng.normal(size=s.points.shape) / 3
-    refit = SurfaceDistance(s).moved(moved)
-    fresh = Surface(moved, s.faces)
-    x = mixed_points(fresh, rng, 300)
-    r = refit.query(x)
-    np.testing.assert_allclose(r.distance, brute_force(fresh, x), rtol=1e-12, atol=1e-14)
-    np.testing.assert_allclose(r.distance, SurfaceDistance(fresh).query(x).distance, rtol=1e-13)
-    np.testing.assert_array_equal(refit.surface.points, moved)
+    x = np.array([[4.5, 0.3, 0.4], [6.0, 0.0, 0.0], [4.0, 2.0, 1.0], [2.5, 2.5, 0.0]])
+    r = SurfaceDistance(s).query(x)
+    np.testing.assert_allclose(r.distance, brute_force(s, x), rtol=1e-12)
+    np.testing.assert_allclose(r.closest, [[4.5, 0, 0], [5, 0, 0], [4, 2, 0], [3, 2, 0]])
+    assert r.face.tolist() == [s.n_faces - 2, s.n_faces - 2, s.n_faces - 1, s.n_faces - 1]
 
 
-def test_a_few_points_find_what_a_batch_finds():
-    # A few points at a time search a KD-tree ball instead of the hierarchy; the ball must
-    # reach the nearest face however far the point (and past the oversized triangle's split
-    # parts), and break ties between faces at a shared vertex or edge as the hierarchy does.
+def test_a_point_gets_the_same_answer_alone_or_in_a_batch():
+    # Points queried a few at a time and all together, including vertices and edge midpoints,
+    # where several faces are nearest: the same face, distance and point either way.
     e = ellipsoid(3)
     big = np.array([[-2.0, -2, 1.5], [3, -2, 1.5], [0.5, 4, 1.5]])
     s = Surface(
@@ -198,11 +190,11 @@ def test_a_few_points_find_what_a_batch_finds():
     )
     x = np.concatenate([mixed_points(s, np.random.default_rng(9), 300), s.points[::3]])
     sd = SurfaceDistance(s)
-    assert len(x) > 2 * distance._FEW  # the batch goes down the hierarchy
     batch = sd.query(x)
     few = [sd.query(x[i : i + 5]) for i in range(0, len(x), 5)]
     np.testing.assert_array_equal(np.concatenate([r.face for r in few]), batch.face)
     np.testing.assert_array_equal(np.concatenate([r.distance for r in few]), batch.distance)
+    np.testing.assert_array_equal(np.concatenate([r.closest for r in few]), batch.closest)
     np.testing.assert_allclose(batch.distance, brute_force(s, x), rtol=1e-12, atol=1e-14)
 
 
@@ -237,19 +229,6 @@ def test_distance_within_refuses_a_bound_that_reaches_no_face():
     s = ellipsoid(2)
     with pytest.raises(ValueError, match="bound"):
         distance_within(s.points, s.faces, np.array([[30.0, 0, 0]]), np.array([1.0]))
-
-
-def test_band_is_exact_inside_and_an_upper_bound_outside():
-    s = ellipsoid(3)
-    x = mixed_points(s, np.random.default_rng(7), 300)
-    sd = SurfaceDistance(s)
-    exact = sd.query(x).distance
-    r = sd.query(x, band=0.1)
-    assert r.exact[exact <= 0.1].all()
-    assert not r.exact[exact > 0.1 + sd.max_radius].any()
-    np.testing.assert_array_equal(r.distance[r.exact], exact[r.exact])
-    assert np.all(r.distance >= exact - 1e-14)
-    assert np.all(r.distance[~r.exact] <= exact[~r.exact] + sd.max_radius)
 
 
 def winding_number(surface: Surface, x: np.ndarray) -> np.ndarray:

@@ -98,8 +98,8 @@ def surface_band(mesh: TetMesh, target: Surface | SurfaceDistance) -> tuple[np.n
     diam = np.repeat(cell_diameters(mesh.points, mesh.tets), 4)[order]
     reach = np.zeros(mesh.n_points)
     reach[owners] = np.maximum.reduceat(diam, first)
-    r = dist.query(mesh.points, band=float(reach.max()))
-    nodes = np.flatnonzero(r.exact & (r.distance <= reach))
+    r = dist.query(mesh.points)
+    nodes = np.flatnonzero(r.distance <= reach)
     if len(nodes) == 0:
         raise InputError(
             f"the target (bounds {dist.surface.bounds.tolist()}) lies outside the background "
