@@ -130,9 +130,37 @@ def test_increments_reach_an_affine_target_exactly(jittered):
     x = mesh.points
     target = x[bv] @ (1.3 * ROT).T + SHIFT
     moved, info = extend_in_increments(x, mesh.tets, bv, target, increments=3, p=0.0)
-    assert info == {"increments": 3, "split": 0}
+    assert info == {"increments": 3, "split": 0, "folded": False}
     expected = x @ (1.3 * ROT).T + SHIFT
     assert np.abs(moved - expected).max() <= 3 * ACCURACY * np.abs(expected - x).max()
+
+
+def test_after_a_fold_of_the_boundary_s_own_making_the_rest_goes_in_one_step(jittered):
+    # A lone cell with all four vertices prescribed, turned inside out two thirds along the
+    # path: no increment can keep it valid, as where the boundary map turns a facet over.
+    # The increments before it are split down to the smallest; after it, "split" crawls on
+    # at the smallest step (each folds the lone cell again), "rest" takes one more step.
+    mesh, bv = jittered
+    n = mesh.n_points
+    lone = np.array([[2.0, 0, 0], [3, 0, 0], [2, 1, 0], [2, 0, 1]])
+    x = np.vstack([mesh.points, lone])
+    tets = np.vstack([mesh.tets, n + np.arange(4)[None]])
+    fixed = np.r_[bv, n + np.arange(4)]
+    flipped = lone.copy()
+    flipped[3, 2] = -0.5
+    target = np.vstack([x[bv] @ (1.3 * ROT).T + SHIFT, flipped])
+    expected = mesh.points @ (1.3 * ROT).T + SHIFT
+    taken = {}
+    for after_fold in ("rest", "split"):
+        moved, info = extend_in_increments(
+            x, tets, fixed, target, increments=4, p=0.0, after_fold=after_fold
+        )
+        assert info["folded"]
+        taken[after_fold] = info["increments"]
+        np.testing.assert_allclose(moved[fixed], target, rtol=0, atol=1e-12)
+        assert min_quality(moved[:n], mesh.tets) > 0
+        assert np.abs(moved[:n] - expected).max() <= 3 * ACCURACY * np.abs(expected - x[:n]).max()
+    assert taken["rest"] <= 8 < 20 <= taken["split"], taken
 
 
 @pytest.mark.parametrize("model", ["harmonic", "elastic"])

@@ -120,43 +120,58 @@ def extend_in_increments(
     p: float = 2.0,
     model: str = "harmonic",
     max_subdivisions: int = 4,
+    after_fold: str = "split",
 ) -> tuple[np.ndarray, dict]:
     """Move the fixed vertices from ``points0[fixed]`` to ``target_fixed (nf, 3)`` in
     ``increments`` equal steps, re-weighting the interior extension after each.
 
-    An increment that would invert a cell is split in two (up to ``max_subdivisions`` times);
-    the result may still contain inverted cells if even the smallest increment folds, which the
-    caller checks.
+    An increment that would invert a cell is split in two (up to ``max_subdivisions`` times).
+    If even the smallest increment folds, the boundary's own motion folds cells there and the
+    result will have inverted cells, which the caller checks (and untangles). The rest of the
+    motion then goes on in increments split as before (``after_fold="split"``), or in one
+    step (``"rest"``): much faster, as every later increment folds more cells and each one is
+    stiffer for CG, but a rougher path, whose tangle can be harder to undo.
 
     Returns
     -------
     points : (n, 3) float64, the moved mesh.
-    info : ``{"increments": taken, "split": how many increments were split}``.
+    info : ``{"increments": taken, "split": how many increments were split, "folded": whether
+        even the smallest increment folded}``.
     """
+    if after_fold not in ("rest", "split"):
+        raise ValueError(f"after_fold = {after_fold!r}, expected 'rest' or 'split'")
     ext = Extension(tets, fixed, p=p, model=model)
     x = points0.copy()
     start = points0[fixed]
     total = target_fixed - start
     done, split = 0.0, 0
     step = 1.0 / max(increments, 1)
-    taken = 0
+    taken, folded = 0, False
+    subdivisions = max_subdivisions
     while done < 1.0 - 1e-12:
         h0 = h = min(step, 1.0 - done)
         # A fresh multigrid setup per increment: the weights change too much between
         # increments for the last one's hierarchy to precondition well (measured: 10 ->
         # 22 -> 62 CG iterations when reused, against ~10 with a 0.15 s setup).
         d = ext.solve(x, start + (done + h) * total - x[fixed], reuse=False)
-        for _ in range(max_subdivisions + 1):
+        for _ in range(subdivisions + 1):
             # With the weights of x fixed the extension is linear in the boundary motion, so
             # half the increment is half the displacement: a split needs no second solve.
             trial = x + (h / h0) * d
-            if all_valid(trial, tets) or h <= step / 2**max_subdivisions:
+            valid = all_valid(trial, tets)
+            if valid or h <= step / 2**subdivisions:
                 break
             h *= 0.5
             split += 1
         x = trial
         done += h
+        if not valid and not folded:
+            folded = True
+            if after_fold == "rest":
+                # Crawling on at the smallest step folded more cells at every step, each one
+                # stiffer for CG (20-degree wedge: 12 more steps, 15 -> 117 CG iterations).
+                step, subdivisions = 1.0 - done, 0
         # Exactly on the path (the end exactly at the target), not up to round-off.
         x[fixed] = target_fixed if done >= 1.0 - 1e-12 else start + done * total
         taken += 1
-    return x, {"increments": taken, "split": split}
+    return x, {"increments": taken, "split": split, "folded": folded}

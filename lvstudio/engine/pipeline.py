@@ -227,15 +227,27 @@ def _default_events(target: Target, params: FitParams, given: TetMesh | None):
     else:
         flowed = outcome.points
     bnd = BoundaryTopology.of(fine)
-    attempts = [params.snap.cover, 0] if params.snap.cover else [0]
-    for cover in attempts:
-        xb, facet_tags, bmap = _boundary_positions(fine, bnd, flowed, target, dist, params, cover)
-        offset = 0.0
-        if params.snap.enabled and params.snap.volume_match:
-            xb, offset = bnd.match_volume(xb, target.volume)
+    # Each attempt can leave a tangle that no vertex move undoes; the next is slower or
+    # covers less. First the interior's quick path past a fold, then its careful one, then
+    # the plain map without coverage pulls.
+    attempts = [(params.snap.cover, "rest"), (params.snap.cover, "split")]
+    if params.snap.cover:
+        attempts.append((0, "split"))
+    mapped = {}
+    while attempts:
+        cover, after_fold = attempts.pop(0)
+        if cover not in mapped:
+            xb, facet_tags, bmap = _boundary_positions(
+                fine, bnd, flowed, target, dist, params, cover
+            )
+            offset = 0.0
+            if params.snap.enabled and params.snap.volume_match:
+                xb, offset = bnd.match_volume(xb, target.volume)
+            mapped[cover] = xb, facet_tags, bmap, offset
+        xb, facet_tags, bmap, offset = mapped[cover]
         # The interior is solved once more from the undeformed template with the final
         # boundary displacement: the quality the flow lost along the way need not stay.
-        points, ext_info = extend_snap(fine, bnd.vertices, xb, params)
+        points, ext_info = extend_snap(fine, bnd.vertices, xb, params, after_fold)
         mesh = fine.with_points(points)
         q = mean_ratio(mesh.points, mesh.tets)
         history.append(_stage_row("snap", len(history) + 1, mesh, q, bnd, fit_of))
@@ -249,15 +261,17 @@ def _default_events(target: Target, params: FitParams, given: TetMesh | None):
         )
         slide = None if bmap is None else bmap.sliding(bnd.vertices, mesh.n_points, offset)
         mesh = optimise(mesh, params, slide)
-        if cover == 0 or (mesh.quality() > 0).all():
+        if not ext_info["folded"]:
+            # Without a fold both paths are the same.
+            attempts = [a for a in attempts if a[0] != cover]
+        if (mesh.quality() > 0).all() or not attempts:
             break
-        # Coverage pulls can leave a cell no vertex move repairs: the plain map cannot.
-        yield Event(
-            "snap",
-            "inverted cells after the coverage pulls; mapping again without",
-            0.8,
-            level="warning",
+        again = (
+            "extending the interior again in split increments"
+            if attempts[0][0] == cover
+            else "mapping again without the coverage pulls"
         )
+        yield Event("snap", f"inverted cells after the snap; {again}", 0.8, level="warning")
     extra = {
         "snap": {
             "volume_offset": offset,
@@ -514,10 +528,15 @@ def _adaptive_fields(target, dist, lo, hi, sigma, L, params, clock):
 
 
 def extend_snap(
-    mesh: TetMesh, vertices: np.ndarray, xb: np.ndarray, params: FitParams
+    mesh: TetMesh,
+    vertices: np.ndarray,
+    xb: np.ndarray,
+    params: FitParams,
+    after_fold: str = "split",
 ) -> tuple[np.ndarray, dict]:
     """``(points (n, 3), info)``: ``mesh`` with its boundary ``vertices`` moved to ``xb (nb, 3)``
-    and its interior carried along by the extension the parameters choose (in increments)."""
+    and its interior carried along by the extension the parameters choose (in increments;
+    ``after_fold`` as in :func:`~lvstudio.engine.extension.extend_in_increments`)."""
     model = "elastic" if params.flow.interior == "elastic" else "harmonic"
     return extend_in_increments(
         mesh.points,
@@ -527,6 +546,7 @@ def extend_snap(
         increments=params.snap.increments,
         p=params.flow.p,
         model=model,
+        after_fold=after_fold,
     )
 
 
