@@ -114,12 +114,6 @@ def arrows(sample: pv.DataSet, vectors: str, length: float) -> pv.PolyData:
     return sample.glyph(orient=vectors, scale="_scale", factor=length, geom=geom)
 
 
-def tet_grid(points: np.ndarray, tets: np.ndarray) -> pv.UnstructuredGrid:
-    """An unstructured grid of tetrahedra (all ``points`` kept, so they can be updated)."""
-    tets = np.asarray(tets)
-    return pv.UnstructuredGrid({pv.CellType.TETRA: tets}, np.asarray(points, float))
-
-
 def boundary_faces(tets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The triangles of ``tets (c, 4)`` that belong to one tetrahedron only (its surface).
 

@@ -746,10 +746,8 @@ class MeshView(View3D):
         self.normal = np.array([1.0, 0.0, 0.0])
         self._kept = np.zeros(0, dtype=np.int64)
         self._target = None
-        #: The cells shown (those the cut keeps), with the data they are coloured by.
-        self.grid: pv.UnstructuredGrid | None = None
-        # What is drawn: the surface of ``grid``, whose points a step updates in place (see
-        # sync), and the cell of ``grid`` behind each of its triangles.
+        # What is drawn: the surface of the cells the cut keeps, whose points a step updates in
+        # place (see sync), and the kept cell behind each of its triangles.
         self._surface: pv.PolyData | None = None
         self._face_cell = np.zeros(0, dtype=np.int64)
         self._shown = ""
@@ -758,7 +756,7 @@ class MeshView(View3D):
 
     def clear(self) -> None:
         self.points = self.tets = self.quality = self.fit_error = None
-        self.grid = self._surface = None
+        self._surface = None
         self._target = None
         self._shown = ""
         self._plane_set = False
@@ -800,6 +798,12 @@ class MeshView(View3D):
         self._defer("topology")
 
     @property
+    def surface(self) -> pv.PolyData | None:
+        """The drawn surface of the cells the cut keeps (all of the mesh's points, coloured
+        by :attr:`colour`), or ``None`` before a mesh."""
+        return self._surface
+
+    @property
     def colour(self) -> str:
         """What the mesh is coloured by now: ``"quality"`` or ``"fit error"``."""
         if self.colour_box.currentData() == "fit_error" and self.fit_error is not None:
@@ -811,15 +815,14 @@ class MeshView(View3D):
         if "target" in d and self._target is not None:
             draw_target(self.plotter, self._target, opacity=0.15)
         if self.tets is not None:
-            if "topology" in d or self.grid is None:
+            if "topology" in d or self._surface is None:
                 if self.cut_box.isChecked():
                     self._kept = scene.half_space_cells(
                         self.points, self.tets, self.origin, self.normal
                     )
                 else:
                     self._kept = np.arange(len(self.tets))
-                self.grid = scene.tet_grid(self.points, self.tets[self._kept])
-                # Drawing the grid itself had VTK extract its surface at every render after
+                # Drawing the kept cells had VTK extract their surface at every render after
                 # a step (a third of the mesh view's render); the cut's surface only changes
                 # with the cells kept.
                 faces, self._face_cell = scene.boundary_faces(self.tets[self._kept])
@@ -832,7 +835,6 @@ class MeshView(View3D):
                     self._surface.copy_from(surface)
                 self._show_hint("")
             elif "points" in d:
-                self.grid.points = self.points
                 self._surface.points = self.points
             self._colour()
         d.clear()
@@ -840,7 +842,6 @@ class MeshView(View3D):
     def _colour(self) -> None:
         name = self.colour
         if name == "fit error":
-            self.grid.point_data["fit error"] = self.fit_error
             self._surface.point_data["fit error"] = self.fit_error
             # From 0, and at least 1 % of the mesh's size: a fit to round-off looks uniform
             # instead of showing its noise at full contrast.
@@ -848,7 +849,6 @@ class MeshView(View3D):
             clim, cmap = (0.0, max(_finite_range(self.fit_error)[1], floor)), "cividis"
         else:
             q = self.quality[self._kept] if self.quality is not None else np.ones(len(self._kept))
-            self.grid.cell_data["quality"] = q
             self._surface.cell_data["quality"] = q[self._face_cell]
             clim, cmap = (0.0, 1.0), QUALITY_CMAP
         if self._shown != name:

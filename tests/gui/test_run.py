@@ -154,9 +154,9 @@ def test_the_final_view_shows_the_fitted_mesh_coloured_by_fit_error(fitted, rege
     w = fitted.window
     mesh = w.mesh
     result = w.run.result
-    np.testing.assert_array_equal(mesh.grid.points, result.mesh.points)
+    np.testing.assert_array_equal(mesh.surface.points, result.mesh.points)
     assert mesh.colour == "fit error"
-    np.testing.assert_array_equal(mesh.grid.point_data["fit error"], result.fit_error)
+    np.testing.assert_array_equal(mesh.surface.point_data["fit error"], result.fit_error)
     # The mesh covers the pixels its vertices project to: with the translucent target out
     # of the way, hiding the mesh turns them back into background.
     w.camera.look_at(w.heart.selection_bounds())
@@ -170,7 +170,9 @@ def test_the_final_view_shows_the_fitted_mesh_coloured_by_fit_error(fitted, rege
     hidden = mesh.image()
     actors["mesh"].SetVisibility(True)
     actors["target"].SetVisibility(True)
-    px = project(mesh.plotter, mesh.grid.points[np.unique(mesh.grid.cells_dict[10])])
+    drawn = mesh.surface.regular_faces
+    assert len(drawn) > 0
+    px = project(mesh.plotter, mesh.surface.points[np.unique(drawn)])
     diff = np.abs(pixels_at(shown, px).astype(int) - pixels_at(hidden, px).astype(int)).max(1)
     assert (diff > 20).mean() > 0.9
     mesh.colour_box.setCurrentIndex(1)
