@@ -226,6 +226,15 @@ def test_a_worker_starts_with_the_allocator_keeping_freed_memory():
     assert {k: os.environ.get(k) for k in names} == before
 
 
+def test_a_one_thread_worker_gets_one_thread_in_every_numerical_library():
+    # BLAS and OpenMP, and libigl, whose distance queries of 10k points or more otherwise
+    # take every core: two workers on two cores then ran 4 threads (2 workers: 0.65x -> 0.54x
+    # of one worker's wall time on the phantom series).
+    names = ["IGL_NUM_THREADS", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS"]
+    with start_worker("workers_helpers:environment", {"names": names}, threads=1) as h:
+        assert h.result() == dict.fromkeys(names, "1")
+
+
 def test_a_worker_imports_no_gui_and_nothing_heavy_before_its_job_needs_it():
     with start_worker("workers_helpers:loaded_modules") as h:
         loaded = {name.split(".")[0] for name in h.result()}

@@ -69,6 +69,7 @@ _THREAD_VARS = (
     "MKL_NUM_THREADS",
     "VECLIB_MAXIMUM_THREADS",
     "NUMEXPR_NUM_THREADS",
+    "IGL_NUM_THREADS",  # libigl's distance queries of 10k points or more
 )
 #: glibc's allocator in a worker keeps freed memory for reuse rather than unmapping or
 #: trimming it. A deformation step allocates and frees the same few megabytes of numpy
