@@ -8,7 +8,7 @@ import pytest
 import trimesh
 from scipy.optimize import brentq
 
-from lvstudio.engine.distance import SurfaceDistance, closest_point_on_triangles, distance_within
+from lvstudio.engine.distance import SurfaceDistance, closest_point_on_triangles
 from lvstudio.engine.errors import InputError
 from lvstudio.engine.surface import Surface
 
@@ -196,39 +196,6 @@ def test_a_point_gets_the_same_answer_alone_or_in_a_batch():
     np.testing.assert_array_equal(np.concatenate([r.distance for r in few]), batch.distance)
     np.testing.assert_array_equal(np.concatenate([r.closest for r in few]), batch.closest)
     np.testing.assert_allclose(batch.distance, brute_force(s, x), rtol=1e-12, atol=1e-14)
-
-
-@pytest.mark.parametrize("slack", [1.0, 1.5, 20.0])
-def test_distance_within_a_bound_is_exact(slack):
-    # Any upper bound of the distance will do (a tight one, a loose one, a very loose one),
-    # next to the ellipsoid and far from it; the face reported holds the nearest point.
-    s = ellipsoid(3)
-    x = mixed_points(s, np.random.default_rng(5), 200)[:-4]  # not the points 1e4 away
-    ref = brute_force(s, x)
-    d, face = distance_within(s.points, s.faces, x, slack * ref + 1e-12)
-    np.testing.assert_allclose(d, ref, rtol=1e-12, atol=1e-14)
-    _, d2 = closest_point_on_triangles(x, s.triangles[face])
-    np.testing.assert_allclose(np.sqrt(d2), ref, rtol=1e-12, atol=1e-14)
-
-
-def test_distance_within_finds_a_long_face_whose_corners_are_all_far():
-    # A fine sphere plus one big triangle beside it (a stretched facet): next to the big
-    # triangle's middle, its corners are ~10 radii away, though the triangle is 0.01 away.
-    s = ellipsoid(3)
-    big = np.array([[3.0, -10.0, -10.0], [3.0, 10.0, -10.0], [3.0, 0.0, 10.0]])
-    points = np.concatenate([s.points, big])
-    faces = np.concatenate([s.faces, [[len(s.points), len(s.points) + 1, len(s.points) + 2]]])
-    x = np.array([[3.01, 0.0, 0.0], [2.99, 1.0, -2.0], [0.8, 0.0, 0.0]])
-    ref = brute_force(Surface(points, faces), x)
-    d, face = distance_within(points, faces, x, ref * 1.5)
-    np.testing.assert_allclose(d, ref, rtol=1e-12)
-    assert face[:2].tolist() == [len(faces) - 1] * 2
-
-
-def test_distance_within_refuses_a_bound_that_reaches_no_face():
-    s = ellipsoid(2)
-    with pytest.raises(ValueError, match="bound"):
-        distance_within(s.points, s.faces, np.array([[30.0, 0, 0]]), np.array([1.0]))
 
 
 def winding_number(surface: Surface, x: np.ndarray) -> np.ndarray:

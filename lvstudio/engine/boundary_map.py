@@ -32,7 +32,7 @@ from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.spatial import cKDTree
 
 from .capping import triangle_quality
-from .distance import SurfaceDistance, distance_within
+from .distance import SurfaceDistance
 from .flow import BoundaryTopology
 from .optimize import relax_on_surface
 from .sphere_map import (
@@ -395,7 +395,9 @@ def _cover(x, faces, region, held, target: Target, parts: _Regions, rounds: int)
             # bound is still covered it is not measured again.
             gap = gap + np.linalg.norm(x - last, axis=1)[faces[face]].max(axis=1)
             ask = np.flatnonzero(gap > 0.1 * h)  # ``gap`` is a new array; ``face`` ours alone
-            gap[ask], face[ask] = distance_within(x, faces, probe[ask], gap[ask])
+            if len(ask):
+                again = SurfaceDistance(Surface(x, faces)).query(probe[ask])
+                gap[ask], face[ask] = again.distance, again.face
         gaps.append(float(gap.max()))
         if gaps[-1] < best[0]:
             best, stalled = (gaps[-1], x), 0

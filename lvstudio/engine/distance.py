@@ -7,8 +7,6 @@ fallback for degenerate triangles. :class:`SurfaceDistance` finds, for every que
 nearest face in compiled code (a branch-and-bound search, exact whatever the tree's shape),
 and Ericson's routine above gives the closest point and its barycentric weights on that face,
 so that every query reports its nearest feature (face, edge or vertex) the same way.
-:func:`distance_within` measures a few points against a surface that moves between calls,
-for which even building a tree costs more than the query.
 """
 
 from __future__ import annotations
@@ -18,16 +16,10 @@ from functools import cached_property
 
 import igl
 import numpy as np
-import scipy.sparse as sp
-from scipy.spatial import cKDTree
 
 from .errors import InputError
 from .surface import Surface
 from .tolerances import TOL
-
-#: :func:`distance_within` measures faces whose longest edge exceeds this many times the
-#: median's apart, with their own reach.
-_LONG_EDGE = 2.0
 
 
 # Geometry below is in structure-of-arrays layout: a point set is (3, q), components first, so
@@ -121,68 +113,6 @@ def closest_point_on_triangles(p: np.ndarray, tri: np.ndarray) -> tuple[np.ndarr
     tri = np.asarray(tri, dtype=np.float64).transpose(1, 2, 0)
     closest, sqdist, _ = _closest(p, tri[0], tri[1], tri[2])
     return np.ascontiguousarray(closest.T), sqdist
-
-
-def distance_within(
-    points: np.ndarray, faces: np.ndarray, x: np.ndarray, bound: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """Exact distances of ``x (q, 3)`` to the triangle surface ``points (n, 3)``, ``faces
-    (f, 3)``, for points known to lie within ``bound (q,)`` of it; returns ``(distance (q,),
-    face (q,))``, the face where each is reached.
-
-    Only the faces with a corner within ``bound`` plus their longest edge are measured: every
-    corner of the face holding the nearest point is that close. For a few points next to a
-    moving surface this costs less than refitting a :class:`SurfaceDistance`.
-    """
-    tri = points[faces]
-    longest = np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2).max(axis=1)
-    # Two reaches: one for the typical faces, one for the few long ones. A single reach of
-    # the longest edge anywhere made every ball ~15x larger than it needs to be where a
-    # stretched facet or two lie on the surface.
-    long = longest > _LONG_EDGE * np.median(longest)
-    reach = np.asarray(bound, dtype=np.float64)
-    pairs = _faces_near(points, faces, ~long, x, reach + longest[~long].max(initial=0.0))
-    if long.any():
-        pairs = pairs + _faces_near(points, faces, long, x, reach + longest[long].max())
-    pairs = pairs.tocsr()  # (q, f): the candidate faces of each point, by row
-    pairs.sort_indices()
-    row = np.repeat(np.arange(len(x)), np.diff(pairs.indptr))
-    if (np.diff(pairs.indptr) == 0).any():
-        raise ValueError("distance_within: a point is farther from the surface than its bound")
-    t = tri[pairs.indices].transpose(1, 2, 0)
-    _, sq, _ = _closest(np.ascontiguousarray(x[row].T), t[0], t[1], t[2])
-    take = _nearest_candidates(row, pairs.indices, sq)
-    return np.sqrt(sq[take]), pairs.indices[take]
-
-
-def _faces_near(points, faces, which, x, reach) -> sp.csr_matrix:
-    """(q, f) nonzero where face ``f`` is one of ``which (f,) bool`` and has a corner within
-    ``reach (q,)`` of ``x[q]``."""
-    used = np.unique(faces[which])
-    near = cKDTree(points[used]).query_ball_point(x, reach)
-    count = np.fromiter(map(len, near), dtype=np.int64, count=len(near))
-    hit = sp.csr_matrix(
-        (
-            np.ones(count.sum()),
-            used[np.concatenate([*near, []]).astype(np.int64)],
-            np.r_[0, count.cumsum()],
-        ),
-        shape=(len(x), len(points)),
-    )
-    f = np.flatnonzero(which)
-    incident = sp.csr_matrix(
-        (np.ones(3 * len(f)), (faces[f].ravel(), np.repeat(f, 3))),
-        shape=(len(points), len(faces)),
-    )
-    return hit @ incident
-
-
-def _nearest_candidates(query: np.ndarray, cand: np.ndarray, d2: np.ndarray) -> np.ndarray:
-    """Per query (``0..q-1``, each with a candidate), the position in the pair arrays
-    ``query, cand, d2 (p,)`` of its candidate at the smallest ``d2``, ties to the lowest
-    candidate (as a search in index order reports it)."""
-    order = np.lexsort((cand, d2, query))
-    return order[np.r_[True, query[order][1:] != query[order][:-1]]]
 
 
 @dataclass(frozen=True, eq=False)
