@@ -52,10 +52,16 @@ def test_a_slow_consumer_never_slows_the_engine_and_ends_on_the_final_state():
     received = min(observed, key=lambda r: r[-1].elapsed)
     last = received[-1]
     assert isinstance(last, messages.Finished)
-    assert last.elapsed <= 1.10 * wall, (
+    times = (
         f"engine {last.elapsed:.3f} s (cpu {last.cpu:.3f}) with a slow consumer, "
         f"{wall:.3f} s (cpu {cpu:.3f}) without"
     )
+    # The streaming's own work, on the CPU clock, which the machine's load moves less than
+    # the wall clock (a fresh-clone CI run: wall +10.1 %, cpu +2.0 %) ...
+    assert last.cpu <= 1.10 * cpu, times
+    # ... and no waiting for the consumer, which would cost its 0.2 s per message read (it
+    # reads ~9: over 1.6 s, against ~0.65 s alone), with room for the wall clock's noise.
+    assert last.elapsed <= 1.25 * wall, times
     assert last.result == expected  # the same final state as without a consumer
 
     steps = [m for m in received if isinstance(m, messages.Step)]
