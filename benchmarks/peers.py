@@ -37,16 +37,9 @@ GMSH_ALGORITHMS = {"delaunay": 1, "hxt": 10}
 #: TetGen: PLC, radius-edge ratio <= 1.2 and dihedral >= 10 deg; "Q" (quiet) and the volume
 #: bound "a<vol>" are appended.
 TETGEN_QUALITY = "pq1.2/10"
-#: Thread settings a benchmark can run every process with.
-THREADS = {
-    "1": {
-        "OMP_NUM_THREADS": "1",
-        "OPENBLAS_NUM_THREADS": "1",
-        "MKL_NUM_THREADS": "1",
-        "IGL_NUM_THREADS": "1",  # libigl's distance queries of 10k points or more
-    },
-    "default": {},
-}
+#: Thread settings a benchmark can run every process with: one thread in each numerical
+#: library (the variables LV Studio's one-thread workers set), or the machine's defaults.
+THREADS = ("1", "default")
 
 
 # --- peer side ------------------------------------------------------------------------------
@@ -146,7 +139,10 @@ class Run:
 
 def process_env(threads: str) -> dict[str, str]:
     """The environment every timed process runs with (see :data:`THREADS`)."""
-    return os.environ | THREADS[threads]
+    # Imported here, not at the top: the timed peer processes run this file too.
+    from lvstudio.workers.process import THREAD_VARS
+
+    return os.environ | (dict.fromkeys(THREAD_VARS, "1") if threads == "1" else {})
 
 
 def run_timed(cmd: list[str], env: dict[str, str], ok=(0,)) -> Run:
@@ -256,7 +252,7 @@ def load_average() -> str:
 def run_header(threads: str, load_at_start: str) -> str:
     """The run's conditions: the machine is shared with other jobs, so the load average at the
     start and at the end goes above every table."""
-    blas = "OMP_NUM_THREADS=OPENBLAS_NUM_THREADS=1" if threads == "1" else "default threads"
+    blas = "one thread per numerical library" if threads == "1" else "default threads"
     return (
         f"{os.cpu_count()} cores shared with other jobs; load average at start {load_at_start},"
         f" at end {load_average()}; every process run with {blas}"

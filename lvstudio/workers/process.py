@@ -63,7 +63,8 @@ COOPERATIVE_S = 0.4
 TERMINATE_S = 0.25
 #: Seconds a worker that has sent its last message gets to exit before it is terminated.
 EXIT_S = 0.3
-_THREAD_VARS = (
+#: The thread-count variables of the numerical libraries, which ``threads`` sets.
+THREAD_VARS = (
     "OMP_NUM_THREADS",
     "OPENBLAS_NUM_THREADS",
     "MKL_NUM_THREADS",
@@ -209,7 +210,7 @@ def _spawn_env(threads: int | None):
     threads for the numerical libraries (``None``: as this process)."""
     env = dict(KEEP_FREED_MEMORY)
     if threads is not None:
-        env |= {k: str(threads) for k in _THREAD_VARS}
+        env |= {k: str(threads) for k in THREAD_VARS}
     with _env_lock:
         saved = {k: os.environ.get(k) for k in env}
         os.environ.update(env)
