@@ -169,7 +169,7 @@ def extend_in_increments(
             folded = True
             if after_fold == "rest":
                 # Crawling on at the smallest step folded more cells at every step, each one
-                # stiffer for CG (20-degree wedge: 12 more steps, 15 -> 117 CG iterations).
+                # stiffer for CG (20-degree wedge: 12 more steps, 11 -> 117 CG iterations).
                 step, subdivisions = 1.0 - done, 0
         # Exactly on the path (the end exactly at the target), not up to round-off.
         x[fixed] = target_fixed if done >= 1.0 - 1e-12 else start + done * total
