@@ -15,7 +15,13 @@ import workers_helpers as wh
 from lvstudio.engine.events import Event
 from lvstudio.workers import messages, shm, transport
 from lvstudio.workers.mailbox import Mailbox
-from lvstudio.workers.process import KEEP_FREED_MEMORY, WorkerError, spawn_worker, start_worker
+from lvstudio.workers.process import (
+    KEEP_FREED_MEMORY,
+    THREAD_VARS,
+    WorkerError,
+    spawn_worker,
+    start_worker,
+)
 
 pytestmark = pytest.mark.usefixtures("no_orphans_no_leaks")
 
@@ -230,7 +236,8 @@ def test_a_one_thread_worker_gets_one_thread_in_every_numerical_library():
     # BLAS and OpenMP, and libigl, whose distance queries of 10k points or more otherwise
     # take every core: two workers on two cores then ran 4 threads (2 workers: 0.65x -> 0.54x
     # of one worker's wall time on the phantom series).
-    names = ["IGL_NUM_THREADS", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS"]
+    names = list(THREAD_VARS)
+    assert {"IGL_NUM_THREADS", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS"} <= set(names)
     with start_worker("workers_helpers:environment", {"names": names}, threads=1) as h:
         assert h.result() == dict.fromkeys(names, "1")
 
