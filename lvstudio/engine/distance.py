@@ -4,9 +4,10 @@
 (*Real-Time Collision Detection*, 5.1.5), vectorised over point–triangle pairs, with a segment
 fallback for degenerate triangles. :class:`SurfaceDistance` finds, for every query point, the
 *exact* nearest point on a whole surface: libigl's axis-aligned bounding-box tree finds the
-nearest face in compiled code (a branch-and-bound search, exact whatever the tree's shape),
-and Ericson's routine above gives the closest point and its barycentric weights on that face,
-so that every query reports its nearest feature (face, edge or vertex) the same way.
+nearest face and point in compiled code (a branch-and-bound search, exact whatever the tree's
+shape). Where the nearest *feature* matters -- the sign of a distance, a normal -- Ericson's
+routine above recomputes the point on that face with its barycentric weights, so that every
+such query tells a face, an edge and a vertex apart the same way.
 """
 
 from __future__ import annotations
@@ -167,11 +168,13 @@ class SurfaceDistance:
             pseudo-normals at the nearest face, edge or vertex); raises :class:`InputError` for
             a surface that is not closed.
         """
+        if not signed:
+            x = np.ascontiguousarray(np.asarray(x, dtype=np.float64).reshape(-1, 3))
+            sq, face, closest = self._tree.squared_distance(self._points, self._faces, x)
+            return DistanceResult(np.sqrt(sq), closest, face)
         xt, face, closest, sq, bary = self._nearest(x)
-        dist = np.sqrt(sq)
         closest = np.ascontiguousarray(closest.T)
-        if signed:
-            dist = dist * self._sign(xt.T, closest, face, bary.T)
+        dist = np.sqrt(sq) * self._sign(xt.T, closest, face, bary.T)
         return DistanceResult(dist, closest, face)
 
     def _nearest(self, x: np.ndarray):
