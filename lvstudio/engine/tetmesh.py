@@ -110,7 +110,9 @@ def _corners_and_det(points: np.ndarray, tets: np.ndarray):
     ``(m,)`` (six times the signed volume). Every gather is one coordinate of one corner, so
     all the arithmetic runs on contiguous (m,) rows (~3x faster than on ``(m, 3)`` rows)."""
     pt = np.ascontiguousarray(points.T)
-    x = tuple(pt[:, np.ascontiguousarray(tets[:, k])] for k in range(4))
+    # np.take, not pt[:, idx]: the same gather, ~3x faster (numpy's fancy indexing takes a
+    # general path when a slice comes with the index array).
+    x = tuple(np.take(pt, tets[:, k], axis=1) for k in range(4))
     a, b, c = x[1] - x[0], x[2] - x[0], x[3] - x[0]
     det = (
         a[0] * (b[1] * c[2] - b[2] * c[1])
@@ -143,7 +145,7 @@ def barycentric_gradients(points: np.ndarray, tets: np.ndarray) -> tuple[np.ndar
         Signed cell volumes.
     """
     # Component-major gathers keep every operation on contiguous (m,) rows (~1.5x faster).
-    X = points.T[:, tets]  # (3, m, 4)
+    X = np.take(np.ascontiguousarray(points.T), tets, axis=1)  # (3, m, 4)
     a, b, c = (X[:, :, k] - X[:, :, 0] for k in (1, 2, 3))
     bc, ca, ab = _cross(b, c), _cross(c, a), _cross(a, b)
     det = (a * bc).sum(axis=0)
