@@ -311,7 +311,19 @@ def _sweep(points: np.ndarray, star: _Star, normals, cfg: _Setting) -> np.ndarra
     x0 = points[star.vertices]
     moved = np.zeros(k, dtype=bool)
     slot = np.zeros(k, dtype=np.int64)
-    for step in _STEPS:
+    # The sliding vertices' images at every step length, in one projector call: the calls
+    # are small (a colour's sliding vertices) and cost mostly per call, so projecting the
+    # shorter steps of vertices that take the first in vain is cheaper than a call per step
+    # (wedge: smoothing 3.2 -> 2.2 s). Points are projected independently: the same images.
+    sliding = np.flatnonzero(pending & sl)
+    if len(sliding):
+        moves = _STEPS[:, None, None] * d[sliding]
+        ids = np.tile(star.vertices[sliding], len(_STEPS))
+        images = project_points(cfg.project, (x0[sliding] + moves).reshape(-1, 3), ids)
+        images = images.reshape(moves.shape) - x0[sliding]
+        column = np.zeros(k, dtype=np.int64)
+        column[sliding] = np.arange(len(sliding))
+    for j, step in enumerate(_STEPS):
         idx = np.flatnonzero(pending)
         if not len(idx):
             break
@@ -319,8 +331,7 @@ def _sweep(points: np.ndarray, star: _Star, normals, cfg: _Setting) -> np.ndarra
         y = step * d[idx]
         slid = sl[idx]
         if slid.any():
-            ids = star.vertices[idx[slid]]
-            y[slid] = project_points(cfg.project, x0[idx[slid]] + y[slid], ids) - x0[idx[slid]]
+            y[slid] = images[j, column[idx[slid]]]
         slot[idx] = np.arange(len(idx))
         sub = slot[star.owner[rows]]
         sub_t = t if len(idx) == k else t.take(rows)
