@@ -15,11 +15,15 @@ WALL = 0
 def vertex_normals(points: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(n, 3) unit area-weighted normals at the vertices of the triangles ``faces (k, 3)``
     (zero at vertices no triangle uses and where the normals cancel)."""
-    x = points[faces]
+    x = np.take(points, faces, axis=0)
     fn = np.cross(x[:, 1] - x[:, 0], x[:, 2] - x[:, 0])
-    vn = np.zeros_like(points, dtype=np.float64)
-    for i in range(3):
-        np.add.at(vn, faces[:, i], fn)
+    # One bincount per component over the corners in corner-major order: the same sums, in
+    # the same order, as np.add.at corner by corner (with np.take above: 7.1 -> 2.7 ms on the
+    # 27.6k template's 13.2k boundary facets; the optimiser asks for them every sweep).
+    corners, weights = faces.T.ravel(), np.tile(fn, (3, 1))
+    vn = np.zeros((len(points), 3))
+    for c in range(3):
+        vn[:, c] = np.bincount(corners, weights[:, c], minlength=len(points))
     norm = np.linalg.norm(vn, axis=1, keepdims=True)
     return np.divide(vn, norm, out=np.zeros_like(vn), where=norm > 0)
 
