@@ -169,19 +169,24 @@ class SurfaceDistance:
             a surface that is not closed.
         """
         if not signed:
-            x = np.ascontiguousarray(np.asarray(x, dtype=np.float64).reshape(-1, 3))
-            sq, face, closest = self._tree.squared_distance(self._points, self._faces, x)
+            _, sq, face, closest = self._tree_query(x)
             return DistanceResult(np.sqrt(sq), closest, face)
         xt, face, closest, sq, bary = self._nearest(x)
         closest = np.ascontiguousarray(closest.T)
         dist = np.sqrt(sq) * self._sign(xt.T, closest, face, bary.T)
         return DistanceResult(dist, closest, face)
 
+    def _tree_query(self, x: np.ndarray):
+        """libigl's answer for the points ``x (q, 3)``: ``(x (q, 3) float64, squared distance
+        (q,), face (q,), closest (q, 3))``."""
+        x = np.ascontiguousarray(np.asarray(x, dtype=np.float64).reshape(-1, 3))
+        sq, face, closest = self._tree.squared_distance(self._points, self._faces, x)
+        return x, sq, face, closest
+
     def _nearest(self, x: np.ndarray):
         """``(xt (3, q), face (q,), closest (3, q), squared distance (q,), barycentric
-        (3, q))`` of the points ``x (q, 3)``."""
-        x = np.ascontiguousarray(np.asarray(x, dtype=np.float64).reshape(-1, 3))
-        _, face, _ = self._tree.squared_distance(self._points, self._faces, x)
+        (3, q))`` of the points ``x (q, 3)``: Ericson's point on libigl's face."""
+        x, _, face, _ = self._tree_query(x)
         xt = np.ascontiguousarray(x.T)
         tri = self._points[self._faces[face]].transpose(1, 2, 0)
         closest, sq, bary = _closest(xt, tri[0], tri[1], tri[2])
