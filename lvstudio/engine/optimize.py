@@ -317,10 +317,10 @@ def _sweep(points: np.ndarray, star: _Star, normals, cfg: _Setting) -> np.ndarra
     # (wedge: smoothing 3.2 -> 2.2 s). Points are projected independently: the same images.
     sliding = np.flatnonzero(pending & sl)
     if len(sliding):
-        moves = _STEPS[:, None, None] * d[sliding]
+        base, moves = x0[sliding], _STEPS[:, None, None] * d[sliding]
         ids = np.tile(star.vertices[sliding], len(_STEPS))
-        images = project_points(cfg.project, (x0[sliding] + moves).reshape(-1, 3), ids)
-        images = images.reshape(moves.shape) - x0[sliding]
+        images = project_points(cfg.project, (base + moves).reshape(-1, 3), ids)
+        images = images.reshape(moves.shape) - base
         column = np.zeros(k, dtype=np.int64)
         column[sliding] = np.arange(len(sliding))
     for j, step in enumerate(_STEPS):
