@@ -66,6 +66,15 @@ _SPACE_BELOW = 0.75
 _AVOID = 20.0
 #: Weight of the distance to the rim curve in the rim paths' edge costs (per edge length^2).
 _RIM_PENALTY = 20.0
+#: The template vertices within this many target length scales of a rim path (counted in
+#: mean boundary edges) get more passes of tangential relaxation, :data:`_RIM_RELAX` times
+#: the square of the band's width in edges (relaxation spreads like diffusion): 10 edges and
+#: 40 passes at 27.6k, 5 and 10 at 3.8k. The outcome near the 160-degree cap's lip is
+#: sensitive to both. In trials at 27.6k and 40 passes, 6-12 edges met every floor on every
+#: case, 3 and 5 left a poor cell on the close-orifices variant (min quality 0.15, 0.03);
+#: 11 edges and 48 passes left the 160-degree cap's smallest dihedral angle at 4.5 degrees.
+_RIM_BAND = 0.23
+_RIM_RELAX = 0.4
 
 
 @dataclass(frozen=True, eq=False)
@@ -315,6 +324,26 @@ def map_boundary(
             mine = (region == k) & ~held
             x = relax_on_surface(x, bnd.local, parts.project(k), iterations=relax, fixed=~mine)
         x = _undo_turned_over(x, mapped, bnd.local, parts)
+        # The rim paths were moved onto the rim curves by arc length, past the rows of wall
+        # and cap vertices next to them; these take more passes to even out than the rest,
+        # where more passes only round off the target's tips (the end-systolic apex: 0.8 ->
+        # 1.2 % of D at 50 passes everywhere). The 160-degree cap's wall row stayed a facet
+        # away from the lip's valley: its mapped boundary's largest gap was 1.4 % of D at 10
+        # passes, 0.64 with these.
+        # Their turned facets are undone on their own: undone together with the first passes'
+        # (back to the sphere's image), the ridge between the rims of a rotated copy of the
+        # phantom stayed uncovered at 3.8k (3.4 % of D against 2.0).
+        rings = max(1, round(_RIM_BAND * target.length_scale / edge))
+        band = rim.copy()
+        for _ in range(rings):
+            band |= ring @ band > 0
+        passes = round(_RIM_RELAX * rings**2)
+        evened = x
+        for k in np.unique(region):
+            mine = (region == k) & ~held & band
+            x = relax_on_surface(x, bnd.local, parts.project(k), iterations=passes, fixed=~mine)
+        x = _undo_turned_over(x, evened, bnd.local, parts)
+        info["rim_band"] = {"edges": rings, "passes": passes}
     x, info["coverage"] = _cover(x, bnd.local, region, held, target, parts, cover)
     info["rim_vertices"] = int(rim.sum())
     info["regions"] = {int(k): int((facet_region == k).sum()) for k in np.unique(facet_region)}
