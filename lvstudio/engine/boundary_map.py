@@ -32,6 +32,7 @@ from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.spatial import cKDTree
 
 from .capping import triangle_quality
+from .coverage import probes
 from .distance import SurfaceDistance
 from .flow import BoundaryTopology
 from .optimize import relax_on_surface
@@ -409,7 +410,7 @@ def _cover(x, faces, region, held, target: Target, parts: _Regions, rounds: int)
     # The target's vertices and face centres (what the report's Hausdorff distance samples);
     # a target much finer than the template says nothing more: at most four per mesh vertex
     # (every k-th, deterministic).
-    probe = np.concatenate([surf.points, surf.triangles.mean(axis=1)])
+    probe = probes(surf)
     every = max(1, len(probe) // (4 * len(x)))
     on, part = _probe_parts(surf, region)
     probe, on = probe[::every], on[::every]

@@ -311,6 +311,8 @@ def _sweep(points: np.ndarray, star: _Star, normals, cfg: _Setting) -> np.ndarra
     x0 = points[star.vertices]
     moved = np.zeros(k, dtype=bool)
     slot = np.zeros(k, dtype=np.int64)
+    # A projector may also veto where sliding vertices go (KeepsCover: the target's coverage).
+    admits = getattr(cfg.project, "admits", None)
     # The sliding vertices' images at every step length, in one projector call: the calls
     # are small (a colour's sliding vertices) and cost mostly per call, so projecting the
     # shorter steps of vertices that take the first in vain is cheaper than a call per step
@@ -337,6 +339,9 @@ def _sweep(points: np.ndarray, star: _Star, normals, cfg: _Setting) -> np.ndarra
         sub_t = t if len(idx) == k else t.take(rows)
         f, q, v = _local(sub_t, y[sub], sub, delta[idx], len(idx), cfg.power)
         ok = (f < f0[idx]) & (tangled[idx] | ((v > cfg.vol_floor) & (q >= q0[idx])))
+        if admits is not None:
+            ask = np.flatnonzero(ok & slid)
+            ok[ask] = admits(star.vertices[idx[ask]], x0[idx[ask]] + y[ask], points)
         points[star.vertices[idx[ok]]] = x0[idx[ok]] + y[ok]
         pending[idx[ok]] = False
         moved[idx[ok]] = True

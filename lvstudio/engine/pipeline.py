@@ -38,6 +38,7 @@ import numpy as np
 
 from . import templates
 from .boundary_map import map_boundary, template_sphere
+from .coverage import KeepsCover, probes
 from .distance import SurfaceDistance
 from .edgemap import edge_map
 from .eikonal import solve_eikonal
@@ -73,6 +74,12 @@ _WORST_ROUNDS = 8
 _WORST_GAIN = 1e-3
 #: In that pass the boundary vertices of cells below this quality slide, pinned ones too.
 _RELEASE_BELOW = 0.2
+#: A smoothing pass may widen a probe's gap up to this many mean boundary edges where it is
+#: smaller (:class:`~lvstudio.engine.coverage.KeepsCover`; about 1 % of D at 27.6k). Measured
+#: on the 160-degree cap at 27.6k (largest gap, min quality): no limit 0.96 % of D, 0.223;
+#: 0.4 0.91 %, 0.227; 0.32 0.79 %, 0.226; but at 3.8k 0.32 left the phantom's worst cell at
+#: 0.108 and its rotated copy's at 0.150 (0.159 and 0.177 at 0.4 and without a limit).
+_COVER_SLACK = 0.4
 
 
 @dataclass
@@ -260,7 +267,7 @@ def _default_events(target: Target, params: FitParams, given: TetMesh | None):
             meta={"mesh": "fine", "volume_offset": offset, "cover": cover, **ext_info},
         )
         slide = None if bmap is None else bmap.sliding(bnd.vertices, mesh.n_points, offset)
-        mesh = optimise(mesh, params, slide)
+        mesh = optimise(mesh, params, slide, probes(target.surface))
         if not ext_info["folded"]:
             # Without a fold both paths are the same.
             attempts = [a for a in attempts if a[0] != cover]
@@ -327,10 +334,12 @@ def _boundary_positions(fine, bnd, flowed, target, dist, params, cover):
     return xb, None, None
 
 
-def optimise(mesh: TetMesh, params: FitParams, slide=None) -> TetMesh:
+def optimise(mesh: TetMesh, params: FitParams, slide=None, probe=None) -> TetMesh:
     """Untangle (if needed) and smooth the interior; with ``slide = (mask, projector)`` the
     boundary vertices of poor cells may slide on their own region of the target too (the
-    rest stay where the boundary map put them, which is what covers the target)."""
+    rest stay where the boundary map put them, which is what covers the target). With the
+    target's ``probe (p, 3)`` (:func:`~lvstudio.engine.coverage.probes`) the smoothing's
+    slides keep them covered; untangling may uncover them, validity comes first."""
     bnd_v = mesh.boundary_vertices()
     free = np.ones(mesh.n_points, dtype=bool)
     free[bnd_v] = False
@@ -344,6 +353,13 @@ def optimise(mesh: TetMesh, params: FitParams, slide=None) -> TetMesh:
         bnd = BoundaryTopology.of(mesh)
         h = bnd.mean_edge(mesh.points[bnd.vertices])
         project = Leashed(slide[1], mesh.points.copy(), _LEASH * h)
+
+    def keeping_cover(project, mesh):
+        # Made afresh for each pass: its probes' limits are the gaps when the pass begins.
+        if project is None or probe is None:
+            return project
+        return KeepsCover(project, mesh.points, mesh.boundary_facets(), probe, _COVER_SLACK * h)
+
     for widen in range(1 + (_WIDEN_ROUNDS if slide is not None else 0)):
         bad = q <= 0
         if widen:
@@ -361,7 +377,9 @@ def optimise(mesh: TetMesh, params: FitParams, slide=None) -> TetMesh:
         if bad.any():
             mesh = untangle(mesh, free, project=project)
         if params.smooth.iterations:
-            mesh = smooth_quality(mesh, free, params.smooth.iterations, project=project)
+            mesh = smooth_quality(
+                mesh, free, params.smooth.iterations, project=keeping_cover(project, mesh)
+            )
         q = mean_ratio(mesh.points, mesh.tets)
     if params.smooth.iterations and (q > 0).all():
         if slide is not None:
@@ -374,20 +392,25 @@ def optimise(mesh: TetMesh, params: FitParams, slide=None) -> TetMesh:
         # Off the leash: on the 160-degree cap the worst cell's released vertices had to go
         # farther (min quality 0.196 leashed, 0.207 not).
         unleashed = None if slide is None else slide[1]
-        mesh = _raise_minimum(mesh, q, free, unleashed, params.smooth.iterations)
+        mesh = _raise_minimum(
+            mesh, q, free, lambda m: keeping_cover(unleashed, m), params.smooth.iterations
+        )
     return mesh
 
 
-def _raise_minimum(mesh: TetMesh, q: np.ndarray, free: np.ndarray, project, iterations: int):
+def _raise_minimum(mesh: TetMesh, q: np.ndarray, free: np.ndarray, project_for, iterations: int):
     """Optimise the vertices of the worst cells for their worst cell, round by round, until
-    the minimum quality stops rising. The sum of ``1/mu`` that :func:`smooth_quality` lowers
-    settles where a vertex's one poor cell is outweighed by its many good ones."""
+    the minimum quality stops rising; ``project_for(mesh)`` is each round's projector. The
+    sum of ``1/mu`` that :func:`smooth_quality` lowers settles where a vertex's one poor cell
+    is outweighed by its many good ones."""
     for _ in range(_WORST_ROUNDS):
         near = np.zeros(mesh.n_points, dtype=bool)
         near[mesh.tets[q < _WORST_BELOW].ravel()] = True
         if not (near & free).any():
             break
-        mesh = smooth_quality(mesh, near & free, iterations, project=project, power=_WORST_POWER)
+        mesh = smooth_quality(
+            mesh, near & free, iterations, project=project_for(mesh), power=_WORST_POWER
+        )
         before, q = q.min(), mean_ratio(mesh.points, mesh.tets)
         if q.min() < before + _WORST_GAIN:
             break
@@ -411,7 +434,7 @@ def finish_events(
     (by the boundary map's regions if given, else by the nearest target face), measure;
     yields the ``smooth`` and ``done`` events and returns the :class:`FitResult`."""
     if not optimised:
-        mesh = optimise(mesh, params, slide)
+        mesh = optimise(mesh, params, slide, probes(target.surface))
     bnd = BoundaryTopology.of(mesh)
     q = mean_ratio(mesh.points, mesh.tets)
     history.append(
@@ -607,9 +630,7 @@ def hausdorff(mesh: TetMesh, facets: np.ndarray, target: Target, dist: SurfaceDi
     bsurf = Surface(mesh.points, facets)
     pts = np.concatenate([mesh.points[np.unique(facets)], bsurf.triangles.mean(axis=1)])
     m2t = float(dist.query(pts).distance.max())
-    tsurf = target.surface
-    tpts = np.concatenate([tsurf.points, tsurf.triangles.mean(axis=1)])
-    t2m = float(SurfaceDistance(bsurf).query(tpts).distance.max())
+    t2m = float(SurfaceDistance(bsurf).query(probes(target.surface)).distance.max())
     return m2t, t2m
 
 
