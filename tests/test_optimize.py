@@ -209,6 +209,26 @@ def test_relax_on_surface_never_folds_a_good_surface(ball):
     assert min_angle(out, faces) >= 0.9 * min_angle(ball.points, faces)
 
 
+def test_relax_on_a_patch_moves_its_vertices_as_on_the_whole_surface(ball):
+    # The boundary map relaxes a band near the rims on the facets within a ring of it only:
+    # the moving vertices' neighbours and their facets' vertex normals are all there.
+    faces = ball.boundary_facets()
+    rng = np.random.default_rng(6)
+    p = ball.points.copy()
+    b = np.unique(faces)
+    p[b] = onto_sphere(p[b] + rng.normal(scale=0.01, size=(len(b), 3)))
+    moving = np.zeros(len(p), dtype=bool)
+    moving[b[p[b, 2] > 0.6]] = True  # a cap of the sphere
+    ring = moving.copy()
+    ring[faces[moving[faces].any(axis=1)].ravel()] = True
+    patch = faces[ring[faces].any(axis=1)]
+    assert len(patch) < len(faces) / 2
+    whole = relax_on_surface(p, faces, onto_sphere, iterations=8, fixed=~moving)
+    part = relax_on_surface(p, patch, onto_sphere, iterations=8, fixed=~moving)
+    assert np.abs(whole[moving] - p[moving]).max() > 1e-3  # they moved
+    np.testing.assert_array_equal(part, whole)
+
+
 def test_a_high_power_raises_the_minimum_where_the_sum_has_settled(rough):
     # The sum of 1/mu settles where a vertex's one poor cell is outweighed by its good ones
     # (20 sweeps end where 4 did); (1/mu)^8 on the worst cells' vertices weighs that cell

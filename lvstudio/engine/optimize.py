@@ -509,8 +509,8 @@ def relax_on_surface(
     faces = np.asarray(faces, dtype=np.int64)
     n = len(x)
     e = unique_rows(np.sort(faces[:, [[0, 1], [1, 2], [2, 0]]].reshape(-1, 2), axis=1))
-    A = sp.coo_matrix((np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])))
-    A = sp.csr_matrix(A, shape=(n, n))
+    ij = (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])
+    A = sp.csr_matrix(sp.coo_matrix((np.ones(2 * len(e)), ij), shape=(n, n)))
     deg = np.asarray(A.sum(axis=1)).ravel()
     movable = deg > 0
     if fixed is not None:
