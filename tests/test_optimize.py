@@ -181,12 +181,19 @@ def outward(points: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return np.einsum("ij,ij->i", n, x.mean(axis=1)) > 0
 
 
-def test_relax_on_surface_keeps_points_on_the_sphere_and_unfolds_triangles(ball):
+def noisy_boundary(ball: TetMesh, scale: float, seed: int):
+    """``(facets, boundary vertices, points)``: the ball with its boundary vertices moved at
+    random by ``scale`` and put back on the sphere."""
     faces = ball.boundary_facets()
-    rng = np.random.default_rng(5)
+    rng = np.random.default_rng(seed)
     p = ball.points.copy()
     b = np.unique(faces)
-    p[b] = onto_sphere(p[b] + rng.normal(scale=0.02, size=(len(b), 3)))
+    p[b] = onto_sphere(p[b] + rng.normal(scale=scale, size=(len(b), 3)))
+    return faces, b, p
+
+
+def test_relax_on_surface_keeps_points_on_the_sphere_and_unfolds_triangles(ball):
+    faces, b, p = noisy_boundary(ball, 0.02, 5)
     assert not outward(p, faces).all()  # the noise folded some triangles
     fixed = np.zeros(len(p), dtype=bool)
     fixed[b[:10]] = True
@@ -212,11 +219,7 @@ def test_relax_on_surface_never_folds_a_good_surface(ball):
 def test_relax_on_a_patch_moves_its_vertices_as_on_the_whole_surface(ball):
     # The boundary map relaxes a band near the rims on the facets within a ring of it only:
     # the moving vertices' neighbours and their facets' vertex normals are all there.
-    faces = ball.boundary_facets()
-    rng = np.random.default_rng(6)
-    p = ball.points.copy()
-    b = np.unique(faces)
-    p[b] = onto_sphere(p[b] + rng.normal(scale=0.01, size=(len(b), 3)))
+    faces, b, p = noisy_boundary(ball, 0.01, 6)
     moving = np.zeros(len(p), dtype=bool)
     moving[b[p[b, 2] > 0.6]] = True  # a cap of the sphere
     ring = moving.copy()
