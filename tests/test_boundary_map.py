@@ -10,6 +10,7 @@ import pytest
 from lvstudio.engine import templates
 from lvstudio.engine.boundary_map import (
     BoundaryMap,
+    _simple_cycle,
     map_boundary,
     sliding_by_tags,
     template_sphere,
@@ -274,3 +275,21 @@ def _lv_faces(path) -> str:
     line = next(t for t in text if "LV endocardium" in t)
     a, b = re.search(r"faces (\d+)-(\d+)", line).groups()
     return f"{a}-{b}"
+
+
+@pytest.mark.parametrize(
+    ("walk", "cycle"),
+    [
+        # An excursion in the middle (out to 3, 4 and back to 2) is dropped ...
+        ([1, 2, 3, 4, 2, 5, 6, 7], [1, 2, 5, 6, 7]),
+        # ... and so is one at the end, where the last leg runs back over the first: the
+        # loop round the rim is the long part in between (phantom frame 6 kept [1, 2]).
+        ([1, 2, 3, 4, 5, 6, 7, 8, 2, 9], [2, 3, 4, 5, 6, 7, 8]),
+        # Several, nested and not.
+        ([1, 2, 3, 2, 4, 5, 6, 5, 7, 8, 9, 10, 1], [1, 2, 4, 5, 7, 8, 9, 10]),
+    ],
+)
+def test_a_rim_walk_keeps_its_longest_simple_loop(walk, cycle):
+    out = _simple_cycle(np.array(walk))
+    assert out.tolist() == cycle
+    assert len(set(out.tolist())) == len(out)

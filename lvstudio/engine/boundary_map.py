@@ -618,20 +618,22 @@ def _rim_path(
 
 
 def _simple_cycle(walk: np.ndarray) -> np.ndarray:
-    """Drop the excursions of a closed walk so that no vertex repeats."""
-    out: list[int] = []
-    where: dict[int, int] = {}
-    for v in walk:
-        v = int(v)
-        if v in where:
-            cut = where[v]
-            for w in out[cut + 1 :]:
-                del where[w]
-            out = out[: cut + 1]
+    """The closed walk without repeated vertices: at a vertex it passes twice, the walk is two
+    loops, and the shorter one (an excursion) is dropped. Which loop is the excursion is not
+    which one comes first: where the walk's last leg passes a vertex of its first, dropping the
+    part in between left a path of two vertices round a whole mitral rim (phantom frame 6)."""
+    out = [int(v) for v in walk]
+    while True:
+        seen: dict[int, int] = {}
+        for j, v in enumerate(out):
+            if v in seen:
+                break
+            seen[v] = j
         else:
-            where[v] = len(out)
-            out.append(v)
-    return np.array(out, dtype=np.int64)
+            return np.array(out, dtype=np.int64)
+        i = seen[v]
+        # Drop out[i + 1 : j + 1] (the loop since the first visit), or keep only it.
+        out = out[i:j] if 2 * (j - i) > len(out) else out[: i + 1] + out[j + 1 :]
 
 
 def _no_ear(path: np.ndarray, faces: np.ndarray) -> np.ndarray:
