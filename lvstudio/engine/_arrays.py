@@ -14,6 +14,12 @@ def frozen(a: np.ndarray) -> np.ndarray:
     return a
 
 
+def ramp(counts: np.ndarray) -> np.ndarray:
+    """(counts.sum(),) int64: ``0 .. c-1`` for each ``c`` in ``counts``, concatenated (with
+    ``np.repeat(starts, counts)`` added: the indices of the runs ``starts[i] + 0 .. c-1``)."""
+    return np.arange(counts.sum(), dtype=np.int64) - np.repeat(np.cumsum(counts) - counts, counts)
+
+
 def as_points(points, name: str = "points") -> np.ndarray:
     """``(n, 3) float64`` finite coordinates, read-only."""
     p = np.ascontiguousarray(points, dtype=np.float64)

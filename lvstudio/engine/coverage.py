@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ._arrays import ramp
 from .distance import SurfaceDistance, closest_point_on_triangles
 from .optimize import Projector, project_points
 from .surface import Surface
@@ -77,7 +78,7 @@ class KeepsCover:
         if not count.any():
             return np.ones(len(vertices), bool)
         owner = np.repeat(np.arange(len(vertices)), count)
-        rows = np.repeat(lo - np.cumsum(count) + count, count) + np.arange(count.sum())
+        rows = np.repeat(lo, count) + ramp(count)
         p = self._probe[rows]
         tri = np.take(points, self._corners[p], axis=0)
         tri[np.arange(len(rows)), self._slot[rows]] = to[owner]

@@ -44,6 +44,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ._arrays import ramp
 from .atomic import atomic_path
 from .errors import InputError, OffFormatError, ParameterError
 from .surface import Surface
@@ -134,7 +135,7 @@ def fan_triangulate(counts: np.ndarray, connectivity: np.ndarray) -> tuple[np.nd
         return conn.reshape(-1, 3), np.arange(len(counts), dtype=np.int64)
     first = np.cumsum(counts) - counts
     source = np.repeat(np.arange(len(counts), dtype=np.int64), counts - 2)
-    base = first[source] + _ramp(counts - 2)
+    base = first[source] + ramp(counts - 2)
     return np.stack([conn[first[source]], conn[base + 1], conn[base + 2]], axis=1), source
 
 
@@ -327,11 +328,6 @@ def _count(tok: _Tokens, k: int, path, magic: str, name: str) -> int:
     return value
 
 
-def _ramp(counts: np.ndarray) -> np.ndarray:
-    """(counts.sum(),) int64: ``0 .. c-1`` for each ``c`` in ``counts``, concatenated."""
-    return np.arange(counts.sum(), dtype=np.int64) - np.repeat(np.cumsum(counts) - counts, counts)
-
-
 def _numbers(tok: _Tokens, idx: np.ndarray, chars: np.ndarray, dtype) -> np.ndarray | None:
     """The tokens ``idx`` as ``dtype``, or None if one is not a number of that kind."""
     if not len(idx):
@@ -376,10 +372,10 @@ def _fast(tok: _Tokens, h: _Header):
     if not np.isin(n_colour, _FACE_COLOURS).all():
         return None
     if n_colour.any():
-        tail = np.repeat(starts + 1 + counts, n_colour) + _ramp(n_colour)
+        tail = np.repeat(starts + 1 + counts, n_colour) + ramp(n_colour)
         if _numbers(tok, tail, _REAL_CHARS, np.float64) is None:
             return None
-    conn = _numbers(tok, np.repeat(starts + 1, counts) + _ramp(counts), _INT_CHARS, np.int64)
+    conn = _numbers(tok, np.repeat(starts + 1, counts) + ramp(counts), _INT_CHARS, np.int64)
     if conn is None or conn.min() < 0 or conn.max() >= nv:
         return None
     return (points, *fan_triangulate(counts, conn))
