@@ -356,7 +356,8 @@ def optimise(mesh: TetMesh, params: FitParams, slide=None, probe=None) -> TetMes
 
     def keeping_cover(project, mesh):
         # Made afresh for each pass: its probes' limits are the gaps when the pass begins.
-        if project is None or probe is None:
+        # Only sliding vertices are guarded, and h is the mean edge of a sliding boundary.
+        if slide is None or probe is None:
             return project
         return KeepsCover(project, mesh.points, mesh.boundary_facets(), probe, _COVER_SLACK * h)
 
