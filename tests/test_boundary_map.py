@@ -293,3 +293,35 @@ def test_a_rim_walk_keeps_its_longest_simple_loop(walk, cycle):
     out = _simple_cycle(np.array(walk))
     assert out.tolist() == cycle
     assert len(set(out.tolist())) == len(out)
+
+
+def test_a_rim_leg_past_the_search_limit_is_still_joined(monkeypatch):
+    # The legs between a rim's seeds are searched for within a limit; one not reached by then
+    # was joined through scipy's "no predecessor" (-9999), an index that picks a real vertex
+    # once the boundary has more vertices than that (the 200k template's has 26k).
+    from lvstudio.engine import boundary_map
+
+    ref = templates.load_template("ball-3.8k")
+    bnd = BoundaryTopology.of(ref)
+    u = template_sphere(ref.points[bnd.vertices])
+    phi = np.linspace(0.0, 2 * np.pi, 60, endpoint=False)
+    curve = np.stack([0.9 * np.cos(phi), 0.9 * np.sin(phi), np.full_like(phi, np.sqrt(0.19))], 1)
+    avoid = np.zeros(len(u), bool)
+    free = boundary_map._rim_path(bnd, u, curve, avoid)
+
+    search = boundary_map.dijkstra
+
+    def short(*args, **kwargs):  # every limited search stops at once
+        if "limit" in kwargs:
+            kwargs["limit"] = 1e-9
+        return search(*args, **kwargs)
+
+    monkeypatch.setattr(boundary_map, "dijkstra", short)
+    limited = boundary_map._rim_path(bnd, u, curve, avoid)
+    assert limited.tolist() == free.tolist()
+    edges = {
+        tuple(sorted(e))
+        for f in bnd.local.tolist()
+        for e in ((f[0], f[1]), (f[1], f[2]), (f[2], f[0]))
+    }
+    assert all(tuple(sorted(e)) in edges for e in zip(limited, np.roll(limited, -1), strict=True))

@@ -604,15 +604,21 @@ def _rim_path(
         seeds = seeds[:-1]
     if len(seeds) < 3:
         return seeds
-    # A leg between two seeds is a few edges, or a detour round the avoided vertices.
+    # A leg between two seeds is a few edges, or a detour round the avoided vertices; the
+    # search stops there, and a leg not reached by then is searched for on the whole graph.
     reach = 40 * h * (_AVOID if avoid.any() else 1.0)
-    _, pred = dijkstra(G, indices=seeds, return_predecessors=True, limit=reach)
+    length, pred = dijkstra(G, indices=seeds, return_predecessors=True, limit=reach)
     walk: list[int] = []
     for i, a in enumerate(seeds):
         b = seeds[(i + 1) % len(seeds)]
+        back = (
+            pred[i]
+            if np.isfinite(length[i, b])
+            else dijkstra(G, indices=a, return_predecessors=True)[1]
+        )
         leg = [b]
-        while leg[-1] != a and leg[-1] >= 0:
-            leg.append(pred[i, leg[-1]])
+        while leg[-1] != a:
+            leg.append(back[leg[-1]])
         walk += leg[::-1][:-1]
     return _no_ear(_simple_cycle(np.array(walk)), bnd.local)
 
