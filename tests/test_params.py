@@ -231,6 +231,16 @@ def test_missing_preset_names_the_shipped_ones(tmp_path):
         assert name in str(err.value)
 
 
+def test_a_shipped_name_wins_over_a_directory_of_that_name(tmp_path, monkeypatch):
+    # ``--preset fine`` run where an output folder ``fine`` exists read the folder.
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "fine").mkdir()
+    assert load_preset("fine") == load_preset(presets()["fine"])
+    with pytest.raises(ParameterError, match="a directory, not a preset file") as err:
+        load_preset(tmp_path / "fine")
+    assert str(tmp_path / "fine") in str(err.value)
+
+
 def test_invalid_toml_names_the_file(tmp_path):
     preset = write(tmp_path, "[edge\nsigma = \n")
     with pytest.raises(ParameterError, match="not a valid TOML preset") as err:

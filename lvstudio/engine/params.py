@@ -346,13 +346,16 @@ def load_preset(path: str | Path) -> FitParams:
     """
     path = Path(path)
     shipped = presets()
-    if not path.exists() and str(path) in shipped:
+    # A shipped name wins over a directory of that name (an output folder called "fine").
+    if not path.is_file() and str(path) in shipped:
         path = shipped[str(path)]
+    names = ", ".join(shipped) or "none"
     try:
         data = tomllib.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
-        names = ", ".join(shipped) or "none"
         raise ParameterError(f"{path}: preset file not found (shipped presets: {names})") from None
+    except IsADirectoryError:
+        raise ParameterError(f"{path}: a directory, not a preset file (shipped: {names})") from None
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
         raise ParameterError(f"{path}: not a valid TOML preset: {err}") from None
     data.pop("description", None)
