@@ -44,7 +44,7 @@ from .sphere_map import (
     unit,
     untangle_on_sphere,
 )
-from .surface import WALL, Surface, barycentric, vertex_normals
+from .surface import WALL, Surface, barycentric, face_cross, vertex_normals
 from .target import Target
 
 log = logging.getLogger(__name__)
@@ -549,8 +549,7 @@ def _against(x, faces, parts: _Regions) -> np.ndarray:
 
 def _normals(x, faces) -> np.ndarray:
     """(b, 3) unit normals of the facets ``faces`` at ``x``."""
-    t = x[faces]
-    return unit(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]))
+    return unit(face_cross(x, faces))
 
 
 def _folded(x, faces, before) -> np.ndarray:

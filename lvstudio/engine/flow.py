@@ -32,6 +32,7 @@ import scipy.sparse as sp
 from ._arrays import frozen
 from .extension import Extension
 from .params import FlowParams
+from .surface import face_cross
 from .tetmesh import TetMesh, mean_ratio
 
 #: Weight of the tangential relaxation per step (fraction of the tangential umbrella vector).
@@ -80,8 +81,7 @@ class BoundaryTopology:
 
     def normals(self, xb: np.ndarray) -> np.ndarray:
         """(nb, 3) unit area-weighted vertex normals of the boundary at positions ``xb``."""
-        t = xb[self.local]
-        c = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
+        c = face_cross(xb, self.local)
         n = np.zeros_like(xb)
         for k in range(3):
             for d in range(3):
@@ -100,10 +100,7 @@ class BoundaryTopology:
         return xb + delta * self.normals(xb), float(delta)
 
     def area(self, xb: np.ndarray) -> float:
-        t = xb[self.local]
-        return float(
-            0.5 * np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1).sum()
-        )
+        return float(0.5 * np.linalg.norm(face_cross(xb, self.local), axis=1).sum())
 
     def mean_edge(self, xb: np.ndarray) -> float:
         """Mean boundary edge length at positions ``xb``."""

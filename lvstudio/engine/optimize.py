@@ -34,7 +34,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from .sphere_map import unit
-from .surface import vertex_normals
+from .surface import face_cross, vertex_normals
 from .tetmesh import TetMesh, signed_volumes, unique_edges, unique_rows
 from .tolerances import TOL
 
@@ -524,18 +524,13 @@ def relax_on_surface(
         cand[movable] = project_points(project, x[movable] + d[movable], np.flatnonzero(movable))
         # A triangle folds when its normal turns against the mean normal of its vertices.
         up = normals[faces].sum(axis=1)
-        good = np.einsum("ij,ij->i", _face_normals(x, faces), up) > 0
+        good = np.einsum("ij,ij->i", face_cross(x, faces), up) > 0
         # Each round puts back at least one moved vertex, so this ends (at worst at x).
         while True:
-            folded = good & (np.einsum("ij,ij->i", _face_normals(cand, faces), up) <= 0)
+            folded = good & (np.einsum("ij,ij->i", face_cross(cand, faces), up) <= 0)
             if not folded.any():
                 break
             back = faces[folded].ravel()
             cand[back] = x[back]
         x = cand
     return x
-
-
-def _face_normals(x: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    p = x[faces]
-    return np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])

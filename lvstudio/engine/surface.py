@@ -12,11 +12,17 @@ from ._arrays import as_cells, as_per_cell, as_points
 WALL = 0
 
 
+def face_cross(points: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(k, 3) ``(b - a) x (c - a)`` for the triangles ``faces (k, 3)`` of ``points (n, 3)``:
+    twice the area-weighted normal, pointing by the right-hand rule."""
+    x = np.take(points, faces, axis=0)
+    return np.cross(x[:, 1] - x[:, 0], x[:, 2] - x[:, 0])
+
+
 def vertex_normals(points: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(n, 3) unit area-weighted normals at the vertices of the triangles ``faces (k, 3)``
     (zero at vertices no triangle uses and where the normals cancel)."""
-    x = np.take(points, faces, axis=0)
-    fn = np.cross(x[:, 1] - x[:, 0], x[:, 2] - x[:, 0])
+    fn = face_cross(points, faces)
     # One bincount per component over the corners in corner-major order: the same sums, in
     # the same order, as np.add.at corner by corner (with np.take above: 7.1 -> 2.7 ms on the
     # 27.6k template's 13.2k boundary facets; the optimiser asks for them every sweep).
@@ -92,8 +98,7 @@ class Surface:
     @property
     def face_cross(self) -> np.ndarray:
         """(k, 3) float64: (b - a) x (c - a) per triangle, twice the area-weighted normal."""
-        t = self.triangles
-        return np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
+        return face_cross(self.points, self.faces)
 
     @property
     def face_areas(self) -> np.ndarray:
