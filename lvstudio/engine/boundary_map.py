@@ -553,7 +553,7 @@ def _normals(x, faces) -> np.ndarray:
 
 
 def _folded(x, faces, before) -> np.ndarray:
-    """(b,) facets whose normal turned by more than 60 degrees from ``before``."""
+    """(b,) facets whose normal turned by more than 37 degrees (cosine 0.8) from ``before``."""
     return np.einsum("ij,ij->i", _normals(x, faces), _normals(before, faces)) < 0.8
 
 
