@@ -319,9 +319,5 @@ def test_a_rim_leg_past_the_search_limit_is_still_joined(monkeypatch):
     monkeypatch.setattr(boundary_map, "dijkstra", short)
     limited = boundary_map._rim_path(bnd, u, curve, avoid)
     assert limited.tolist() == free.tolist()
-    edges = {
-        tuple(sorted(e))
-        for f in bnd.local.tolist()
-        for e in ((f[0], f[1]), (f[1], f[2]), (f[2], f[0]))
-    }
+    edges = {tuple(e) for e in boundary_map._edges(bnd).tolist()}
     assert all(tuple(sorted(e)) in edges for e in zip(limited, np.roll(limited, -1), strict=True))

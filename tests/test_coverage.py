@@ -9,6 +9,7 @@ import pytest
 from lvstudio.engine.coverage import KeepsCover, probes
 from lvstudio.engine.distance import SurfaceDistance
 from lvstudio.engine.optimize import smooth_quality
+from lvstudio.engine.phantom import _fibonacci as fibonacci
 from lvstudio.engine.surface import Surface
 from lvstudio.engine.templates import load_template
 from lvstudio.engine.tetmesh import TetMesh
@@ -19,15 +20,6 @@ def onto_sphere(p: np.ndarray, vertices: np.ndarray) -> np.ndarray:
 
 
 onto_sphere.by_vertex = True
-
-
-def sphere_probes(n: int) -> np.ndarray:
-    """(n, 3) Fibonacci points on the unit sphere: the 'target' the ball's boundary covers."""
-    i = np.arange(n) + 0.5
-    z = 1.0 - 2.0 * i / n
-    phi = np.pi * (1.0 + np.sqrt(5.0)) * i
-    r = np.sqrt(1.0 - z**2)
-    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
 
 
 def gaps(mesh: TetMesh, probe: np.ndarray) -> np.ndarray:
@@ -51,7 +43,7 @@ def rough() -> TetMesh:
 
 
 def test_guarded_sliding_keeps_every_probe_within_its_limit(rough):
-    probe = sphere_probes(4000)
+    probe = fibonacci(4000)  # the 'target' the ball's boundary covers
     before = gaps(rough, probe)
     free = np.ones(rough.n_points, dtype=bool)
     plain = smooth_quality(rough, free, iterations=4, project=onto_sphere)
@@ -70,7 +62,7 @@ def test_guarded_sliding_keeps_every_probe_within_its_limit(rough):
 
 
 def test_an_allowance_lets_small_gaps_grow_up_to_it_and_no_further(rough):
-    probe = sphere_probes(4000)
+    probe = fibonacci(4000)  # the 'target' the ball's boundary covers
     before = gaps(rough, probe)
     allowance = float(np.median(before))
     guard = KeepsCover(onto_sphere, rough.points, rough.boundary_facets(), probe, allowance)
