@@ -58,22 +58,26 @@ _COVER_PATIENCE = 5
 _COVER_STEPS = (0.5, 0.25, 0.125)
 #: Boundary vertices on target faces bent more than this stay put during quality optimisation.
 _PIN_BEND = np.radians(15.0)
-#: Rims closer than this many mean edges of the template keep a row of wall vertices between
-#: them. Measured: the close-orifices variant's rims are 0.66 edges apart at 27.6k (a facet
-#: from rim to rim cut the ridge between them by 1.5 % of D); the phantom's 1.2 at 3.8k, where
-#: a row lowered the coverage (2.1 -> 3.8 % of D) in the one orientation whose paths met.
-_SPACE_BELOW = 0.75
+#: Rims closer than this many template edges keep a row of wall vertices between them: any
+#: closer and one facet can span them. Edges are counted at the rims (:func:`_edge_at`), as the
+#: graded templates are finer there than on average. Measured: the close-orifices variant's
+#: rims are 0.84 edges apart on its graded 27.6k template (0.66 mean edges on the uniform
+#: one); without the row a facet from rim to rim cut the ridge between them by 1.1 % of D
+#: (1.5 % on the uniform one). The phantom's are 1.22 apart at 3.8k, where a row lowered the
+#: coverage (2.1 -> 3.8 % of D) in the one orientation whose paths met.
+_SPACE_BELOW = 1.0
 #: Cost factor of a rim path's edges at another rim or next to it.
 _AVOID = 20.0
 #: Weight of the distance to the rim curve in the rim paths' edge costs (per edge length^2).
 _RIM_PENALTY = 20.0
 #: The template vertices within this many target length scales of a rim path (counted in
-#: mean boundary edges) get more passes of tangential relaxation, :data:`_RIM_RELAX` times
-#: the square of the band's width in edges (relaxation spreads like diffusion): 10 edges and
-#: 40 passes at 27.6k, 5 and 10 at 3.8k. The outcome near the 160-degree cap's lip is
-#: sensitive to both. In trials at 27.6k and 40 passes, 6-12 edges met every floor on every
-#: case, 3 and 5 left a poor cell on the close-orifices variant (min quality 0.15, 0.03);
-#: 11 edges and 48 passes left the 160-degree cap's smallest dihedral angle at 4.5 degrees.
+#: the template's edges at the rims) get more passes of tangential relaxation,
+#: :data:`_RIM_RELAX` times the square of the band's width in edges (relaxation spreads like
+#: diffusion): 12 edges and 58 passes on the phantom's graded 27.6k templates. The outcome
+#: near the 160-degree cap's lip is sensitive to both. In trials on the uniform 27.6k template
+#: (10 edges and 40 passes by default) 6-12 edges at 40 passes met every floor on every case,
+#: 3 and 5 left a poor cell on the close-orifices variant (min quality 0.15, 0.03); 11 edges
+#: and 48 passes left the 160-degree cap's smallest dihedral angle at 4.5 degrees.
 _RIM_BAND = 0.23
 _RIM_RELAX = 0.4
 
@@ -280,7 +284,11 @@ def map_boundary(
     # A copy: comparing a sparse matrix sorts its indices in place, and this one is cached
     # with the connectivity; its next product would then sum in another order.
     ring = (bnd.umbrella.copy() > 0).astype(np.float64)  # the 0/1 vertex adjacency
-    edge = bnd.mean_edge(proxy)
+    # The edge length by which rims' spacing and band are counted: the template's at the rims.
+    loops = [c.loop for c in target.caps]
+    edge = (
+        _edge_at(bnd, proxy, surf.points[np.concatenate(loops)]) if loops else bnd.mean_edge(proxy)
+    )
     spaced = False
     for i, cap in enumerate(target.caps):
         avoid = np.zeros(len(u), bool)
@@ -553,8 +561,10 @@ def _normals(x, faces) -> np.ndarray:
 
 
 def _folded(x, faces, before) -> np.ndarray:
-    """(b,) facets whose normal turned by more than 37 degrees (cosine 0.8) from ``before``."""
-    return np.einsum("ij,ij->i", _normals(x, faces), _normals(before, faces)) < 0.8
+    """(b,) facets whose normal turned by more than 37 degrees (cosine 0.8) from ``before``,
+    or that collapsed (no normal)."""
+    with np.errstate(invalid="ignore"):  # a collapsed facet's normal is nan
+        return ~(np.einsum("ij,ij->i", _normals(x, faces), _normals(before, faces)) >= 0.8)
 
 
 def _rims_closer_than(target: Target, i: int, gap: float) -> bool:
@@ -572,6 +582,16 @@ def _between_rims(ring: sp.csr_matrix, rim_tag: np.ndarray, rim: np.ndarray) -> 
         return np.zeros(len(rim), bool)
     touch = np.stack([ring @ (rim & (rim_tag == t)) > 0 for t in tags], axis=1)
     return ~rim & (touch.sum(axis=1) >= 2)
+
+
+def _edge_at(bnd: BoundaryTopology, xb: np.ndarray, points: np.ndarray) -> float:
+    """Mean length of the boundary edges (at positions ``xb (nb, 3)``) that touch the vertices
+    nearest to ``points (k, 3)``."""
+    near = np.zeros(len(xb), bool)
+    near[cKDTree(xb).query(points)[1]] = True
+    e = _edges(bnd)
+    e = e[near[e].any(axis=1)]
+    return float(np.linalg.norm(xb[e[:, 0]] - xb[e[:, 1]], axis=1).mean())
 
 
 def _edges(bnd: BoundaryTopology) -> np.ndarray:
