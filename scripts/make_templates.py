@@ -8,10 +8,16 @@ For each shape of :data:`lvstudio.engine.templates.SHAPES` (semi-axes ``(k, 1, 1
   :func:`lvstudio.engine.templates.refine_spheroid` and renumbered by reverse Cuthill–McKee.
   Refining a coarser gmsh mesh gave clearly better cells than meshing at the final size
   (``--compare`` prints the table).
-- ``<shape>-27.6k``: ``<shape>-3.8k`` refined once more, *nested* in it: its numbering is
+- ``ball-27.6k``: ``ball-3.8k`` refined once more, *nested* in it: its numbering is
   :func:`lvstudio.engine.refine.refine_uniform`'s and its ``edge_parents`` are stored with it.
-  For the ball this replaced the refinement of a separate coarse gmsh ball, with better cells
+  This replaced the refinement of a separate coarse gmsh ball, with better cells
   (``--compare``).
+- ``<spheroid>-27.6k`` (:data:`lvstudio.engine.templates.GRADED`): graded, made the same way
+  from a gmsh mesh whose size is :data:`POLE_REFINEMENT` times finer near the surface round
+  both poles (:func:`pole_graded`), refined twice; not nested in the uniform
+  ``<spheroid>-3.8k``, and stored without ``edge_parents``. A graded 3.8k companion would be
+  nested, but its fits of the phantom left facets turned against the target next to the
+  aortic rim, which the uniform one does not.
 
 Saved with :func:`lvstudio.engine.templates.save_template`. gmsh is a benchmark-only dependency:
 only this script imports it. The output is deterministic (one thread, fixed seeds).
@@ -42,6 +48,7 @@ sys.path.insert(0, str(ROOT))
 from lvstudio.engine.optimize import smooth_quality  # noqa: E402
 from lvstudio.engine.refine import refine_ball  # noqa: E402
 from lvstudio.engine.templates import (  # noqa: E402
+    GRADED,
     SHAPES,
     TEMPLATE_FILES,
     clear_cache,
@@ -56,7 +63,7 @@ from lvstudio.engine.tetmesh import TetMesh  # noqa: E402
 #: shape -> (gmsh mesh size of the coarse mesh, gmsh 2D algorithm); chosen among h = 0.205 to
 #: 0.225 and algorithms 5 (Delaunay) / 6 (Frontal-Delaunay) for the best minimum quality of the
 #: 3.8k template with ~3.8k-4k vertices (gmsh's counts jump with h; algorithm 6 fails on the
-#: k = 3 surface).
+#: k = 3 surface), before the spheroids were graded (they now have 4.5k-5k).
 RECIPES = {
     "ball": (0.213, 5),
     "prolate1.5": (0.213, 5),
@@ -66,11 +73,47 @@ RECIPES = {
 }
 #: Optimisation sweeps for the shipped templates (the optimiser stops earlier once converged).
 ITERATIONS = 20
+#: The prolate templates are graded: near their surface, in a cap round each end of the long
+#: axis (where the placement puts the base and the apex), the gmsh size is this many times
+#: finer. Fitted one by one on the uniform 27.6k spheroids, 22 of the phantom's 34 frames met
+#: every floor; the others missed where a feature is finer than the boundary's edges (2.5 % of
+#: L): the ridge between the aortic and mitral rims (about 2 % of L in radius) and pointed
+#: apices. With this grading (and 30 relaxation passes, ``snap.relax``) all 34 do.
+POLE_REFINEMENT = 1.3
+#: The caps: fully refined within this distance of each pole along the long axis, then back
+#: to the uniform size over :data:`POLE_RAMP` (template units, the length scale L is 2), so
+#: that the orifices, placed at the base pole, and the apex lie well inside.
+POLE_DEPTH = 0.8
+POLE_RAMP = 0.4
+#: ... and within this depth below the surface, which is what the fit resolves (a graded
+#: volume would add cells that only the flow solver sees).
+SKIN = 0.25
 
 
-def gmsh_spheroid(axes, h, algorithm=6, algorithm3d=1, optimize=True, netgen=True) -> TetMesh:
-    """A gmsh tetrahedral mesh of the centred ellipsoid ``axes (3,)`` with uniform size ``h``,
-    its boundary vertices on the analytic ellipsoid."""
+def _smoothstep(t: float) -> float:
+    t = min(max(t, 0.0), 1.0)
+    return t * t * (3.0 - 2.0 * t)
+
+
+def pole_graded(axes, h):
+    """gmsh's size callback for the ellipsoid ``axes (3,)`` (long axis along x): ``h``, made
+    :data:`POLE_REFINEMENT` times finer in the skin of the caps round both poles."""
+    a = np.asarray(axes, dtype=np.float64)
+
+    def size(dim, tag, x, y, z, lc):
+        cap = _smoothstep((abs(x) - (a[0] - POLE_DEPTH - POLE_RAMP)) / POLE_RAMP)
+        r = np.sqrt(((np.array([x, y, z]) / a) ** 2).sum())  # 1 on the surface
+        skin = _smoothstep(1.0 - (1.0 - r) * a[1] / SKIN)
+        return h * (1.0 - (1.0 - 1.0 / POLE_REFINEMENT) * cap * skin)
+
+    return size
+
+
+def gmsh_spheroid(
+    axes, h, algorithm=6, algorithm3d=1, optimize=True, netgen=True, graded=False
+) -> TetMesh:
+    """A gmsh tetrahedral mesh of the centred ellipsoid ``axes (3,)`` with size ``h`` (uniform,
+    or :func:`pole_graded` if ``graded``), its boundary vertices on the analytic ellipsoid."""
     import gmsh
 
     gmsh.initialize()
@@ -93,6 +136,13 @@ def gmsh_spheroid(axes, h, algorithm=6, algorithm3d=1, optimize=True, netgen=Tru
             ("Mesh.RandomSeed", 1),
         ]:
             gmsh.option.setNumber(key, value)
+        if graded:
+            # The lower bound a shade under the finest size, so that gmsh never clips it; and
+            # no sizes spread from the boundary curves: the sphere's seam runs through both
+            # poles, and from it the poles' size spread over the whole surface.
+            gmsh.option.setNumber("Mesh.MeshSizeMin", h / POLE_REFINEMENT * 0.999)
+            gmsh.option.setNumber("Mesh.MeshSizeExtendFromBoundary", 0)
+            gmsh.model.mesh.setSizeCallback(pole_graded(axes, h))
         gmsh.model.mesh.generate(3)
         tags, xyz, _ = gmsh.model.mesh.getNodes()
         _, conn = gmsh.model.mesh.getElementsByType(4)
@@ -137,16 +187,17 @@ def renumbered(mesh: TetMesh) -> TetMesh:
     return TetMesh(mesh.points[perm], tets)
 
 
-def make_coarse(shape: str) -> TetMesh:
-    """The 3.8k-class template of ``shape``."""
+def make_coarse(shape: str, graded: bool = False) -> TetMesh:
+    """The 3.8k-class template of ``shape``, or (``graded``) the graded mesh of that class
+    that the graded 27.6k template refines."""
     h, algorithm = RECIPES[shape]
     axes = semi_axes(shape)
-    mesh = optimised(gmsh_spheroid(axes, h, algorithm), axes)
+    mesh = optimised(gmsh_spheroid(axes, h, algorithm, graded=graded), axes)
     return renumbered(refine_spheroid(mesh, axes, iterations=ITERATIONS).mesh)
 
 
 def make_fine(shape: str, coarse: TetMesh):
-    """The 27.6k-class template of ``shape``: the refinement of its 3.8k-class ``coarse``."""
+    """The 27.6k-class template of ``shape``: the refinement of a 3.8k-class ``coarse``."""
     return refine_spheroid(coarse, semi_axes(shape), iterations=ITERATIONS)
 
 
@@ -234,8 +285,12 @@ def main(argv: list[str] | None = None) -> None:
         coarse = make_coarse(shape)
         made = [(coarse, None, time.perf_counter() - t)]
         t = time.perf_counter()
-        ref = make_fine(shape, coarse)
-        made.append((ref.mesh, ref.edge_parents, time.perf_counter() - t))
+        if shape in GRADED:  # refined from a graded mesh, not from the shipped 3.8k one
+            fine, edge_parents = make_fine(shape, make_coarse(shape, graded=True)).mesh, None
+        else:
+            ref = make_fine(shape, coarse)
+            fine, edge_parents = ref.mesh, ref.edge_parents
+        made.append((fine, edge_parents, time.perf_counter() - t))
         for (mesh, edge_parents, seconds), size in zip(made, ("3.8k", "27.6k"), strict=True):
             name = f"{shape}-{size}"
             path = args.out / TEMPLATE_FILES[name]

@@ -28,10 +28,14 @@ from lvstudio.engine.tetmesh import TetMesh
 from lvstudio.engine.validation import ellipsoid_target
 
 SPHERE = 4.0 / 3.0 * np.pi
-# size -> (vertex count range, min mean-ratio floor, min dihedral floor in degrees)
-SIZE_FLOORS = {"3.8k": ((3600, 4100), 0.5, 15.0), "27.6k": ((26000, 28700), 0.5, 15.0)}
+# size -> (vertex count range of the ball, of the spheroids (graded at 27.6k, so more
+# vertices), min mean-ratio floor, min dihedral floor in degrees)
+SIZE_FLOORS = {
+    "3.8k": ((3600, 4100), (3600, 4100), 0.5, 15.0),
+    "27.6k": ((26000, 28700), (30000, 36500), 0.5, 15.0),
+}
 SHIPPED = [f"{s}-{z}" for s in SHAPES for z in SIZE_FLOORS]
-FINE = [f"{s}-27.6k" for s in SHAPES]
+NESTED_FINE = [f"{s}-27.6k" for s in SHAPES if s not in templates.GRADED]
 
 
 def shape_of(name):
@@ -46,7 +50,8 @@ def radius(points, shape):
 
 @pytest.mark.parametrize("name", SHIPPED)
 def test_shipped_counts_and_quality(name):
-    (lo, hi), q_floor, dih_floor = SIZE_FLOORS[name.rsplit("-", 1)[1]]
+    ball, spheroid, q_floor, dih_floor = SIZE_FLOORS[name.rsplit("-", 1)[1]]
+    lo, hi = ball if shape_of(name) == "ball" else spheroid
     m = load_template(name)
     assert lo <= m.n_points <= hi
     assert 4.5 * m.n_points < m.n_tets < 5.5 * m.n_points
@@ -80,6 +85,25 @@ def test_shipped_template_is_its_analytic_shape(name):
     assert len(b) - len(e) + len(f) == 2
 
 
+@pytest.mark.parametrize("name", SHIPPED)
+def test_27k_spheroids_are_finer_round_their_poles(name):
+    """Graded towards both ends of the long axis (where the base and the apex go), by 1.3 in
+    gmsh's size; the ball and the 3.8k templates are uniform."""
+    shape = shape_of(name)
+    m = load_template(name)
+    f = m.boundary_facets()
+    e = np.unique(np.sort(f[:, [[0, 1], [1, 2], [2, 0]]].reshape(-1, 2), axis=1), axis=0)
+    x = m.points[e].mean(axis=1)[:, 0]
+    length = np.linalg.norm(np.diff(m.points[e], axis=1)[:, 0], axis=1)
+    a = semi_axes(shape)[0]
+    equator = length[np.abs(x) < 0.1].mean()
+    for pole in (length[x > a - 0.4].mean(), length[x < 0.4 - a].mean()):
+        if shape not in templates.GRADED or name.endswith("-3.8k"):
+            assert pole / equator > 0.9
+        else:
+            assert pole / equator < 0.87
+
+
 @pytest.mark.parametrize("shape", list(SHAPES))
 def test_finer_template_is_closer_to_the_solid(shape):
     v = [load_template(f"{shape}-{z}").volume for z in SIZE_FLOORS]
@@ -98,7 +122,7 @@ def test_semi_axes_keep_the_unit_balls_volume():
 # --- nesting -------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("name", FINE)
+@pytest.mark.parametrize("name", NESTED_FINE)
 def test_fine_template_is_the_refinement_of_its_coarse_one(name):
     coarse_name, ref = load_refinement(name)
     assert coarse_name == f"{shape_of(name)}-3.8k" == templates.coarse_companion(name)
@@ -132,7 +156,7 @@ def test_fine_template_is_the_refinement_of_its_coarse_one(name):
     assert bary[:, :4].min() > -0.35
 
 
-@pytest.mark.parametrize("name", ["ball-27.6k", "prolate2.5-27.6k"])
+@pytest.mark.parametrize("name", NESTED_FINE)
 def test_prolongation_interpolates_at_the_nominal_positions(name):
     coarse_name, ref = load_refinement(name)
     coarse = load_template(coarse_name)
@@ -144,6 +168,26 @@ def test_prolongation_interpolates_at_the_nominal_positions(name):
     np.testing.assert_allclose(P @ (coarse.points @ A.T + 1), nominal @ A.T + 1, atol=1e-14)
     assert abs(templates.prolongation(name, coarse_name) - P).max() == 0
     assert templates.prolongation(coarse_name, coarse_name).nnz == coarse.n_points
+
+
+@pytest.mark.parametrize("shape", templates.GRADED)
+def test_a_graded_template_is_not_taken_for_its_companions_refinement(shape):
+    fine, coarse = f"{shape}-27.6k", f"{shape}-3.8k"
+    assert templates.coarse_companion(fine) == coarse  # flowed, and carried by point location
+    assert not templates.refined_from(fine, coarse)
+    assert not templates.refined_from(f"{shape}-200k", coarse)
+    assert templates.refined_from(f"{shape}-200k", fine)
+    with pytest.raises(InputError, match="is not the refinement"):
+        load_refinement(fine)
+    with pytest.raises(InputError, match="is not refined from"):
+        templates.prolongation(fine)
+
+
+def test_the_ball_sizes_are_nested():
+    assert templates.refined_from("200k", "3.8k")
+    assert templates.refined_from("ball-27.6k", "ball-27.6k")
+    assert not templates.refined_from("ball-3.8k", "ball-27.6k")
+    assert not templates.refined_from("ball-27.6k", "prolate2-3.8k")
 
 
 def test_refinement_errors():

@@ -227,7 +227,7 @@ def _default_events(target: Target, params: FitParams, given: TetMesh | None):
         # Nested templates carry their refinement; others are related by point location.
         P = (
             templates.prolongation(name, coarse_name)
-            if name in templates.NESTED
+            if templates.refined_from(name, coarse_name)
             else prolongation_matrix(coarse, fine.points)
         )
         flowed = fine.points + P @ (outcome.points - coarse.points)

@@ -14,16 +14,21 @@ ellipsoids' axes, and vertex moves cannot undo a uniform stretch: placed on the 
 Each shape comes in three sizes, named ``<shape>-<size>``:
 
 - ``-3.8k``: ~3.8k vertices (the ball: 3,856; the thesis's ball had 3,827), shipped;
-- ``-27.6k``: ~27.6k vertices (the ball: 27,359; the thesis's 27,593), shipped;
+- ``-27.6k``: ~27.6k vertices (the ball: 27,359; the thesis's 27,593), shipped. The spheroids'
+  are graded (:data:`GRADED`): 1.3 times finer near the surface in a cap round each pole,
+  where the placement puts the base with its orifices and the apex, so they have 31.6k-34.6k;
+  the uniform ones' boundary edges (2.5 % of the length scale) were coarser than the ridge
+  between the aortic and mitral rims (about 2 % in radius);
 - ``-200k``: ~200k vertices, made from ``-27.6k`` on first use, then cached in memory and under
   ``$XDG_CACHE_HOME/lvstudio`` (tens of seconds, once).
 
-The sizes are nested (:data:`NESTED`): each is the red refinement (:func:`refine_spheroid`) of
-the next smaller one, with the new boundary vertices put on the analytic surface and then every
-vertex moved a little by the quality optimiser. The first ``n_coarse`` vertices of a refined
-template are the coarse vertices in order, vertex ``n_coarse + i`` is (up to those moves) the
-midpoint of coarse edge ``edge_parents[i]``, and cell ``8 k + j`` lies in coarse cell ``k``:
-:func:`load_refinement`, :func:`prolongation`.
+The sizes are nested (:data:`NESTED`), but for the graded templates and their uniform 3.8k
+companions (the flow's motion is carried over by point location): each is the red refinement
+(:func:`refine_spheroid`) of the next smaller one, with the new boundary vertices put on the
+analytic surface and then every vertex moved a little by the quality optimiser. The first
+``n_coarse`` vertices of a refined template are the coarse vertices in order, vertex
+``n_coarse + i`` is (up to those moves) the midpoint of coarse edge ``edge_parents[i]``, and
+cell ``8 k + j`` lies in coarse cell ``k``: :func:`load_refinement`, :func:`prolongation`.
 
 Aliases: ``3.8k``, ``27.6k``, ``200k`` and ``refined`` name the ball; a shape alone
 (``prolate2.5``) its 27.6k template.
@@ -35,7 +40,7 @@ resolve them, as it does not see the target: the pipeline first calls
 
 Any other argument is a path to a tetrahedral mesh in a format meshio reads (``.vtu``,
 ``.msh``, ``.xdmf``, ``.mesh``, ``.xml``, ...) or a template ``.npz``. Shipped templates are
-``.npz`` files with ``points (n, 3) float64``, ``tets (m, 4) int32`` and, for a refined one,
+``.npz`` files with ``points (n, 3) float64``, ``tets (m, 4) int32`` and, for a nested one,
 ``edge_parents (n - n_coarse, 2) int32`` (``scripts/make_templates.py`` makes them); they load
 in ~2 ms (3.8k) or ~30 ms (27.6k).
 """
@@ -73,8 +78,17 @@ SIZES = ("3.8k", "27.6k", "200k")
 TEMPLATE_FILES = {f"{s}-{z}": f"{s}-{z}.npz" for s in SHAPES for z in SIZES[:2]}
 #: Templates made on demand: name -> (source template, recipe version in the cache key).
 REFINED = {f"{s}-200k": (f"{s}-27.6k", "refine_spheroid-1") for s in SHAPES}
-#: Refined template -> the template it is the uniform refinement of.
-NESTED = {f"{s}-{b}": f"{s}-{a}" for s in SHAPES for a, b in itertools.pairwise(SIZES)}
+#: Shapes whose 27.6k template is graded: finer towards both ends of the long axis, where the
+#: placement puts the base (the orifices) and the apex (``scripts/make_templates.py``).
+GRADED = tuple(s for s in SHAPES if s != "ball")
+#: Refined template -> the template it is the uniform refinement of. A graded template is not
+#: nested in its uniform 3.8k companion (the flow's motion is carried over by point location).
+NESTED = {
+    f"{s}-{b}": f"{s}-{a}"
+    for s in SHAPES
+    for a, b in itertools.pairwise(SIZES)
+    if not (s in GRADED and b == "27.6k")
+}
 #: The template a fit may flow first and carry over (:func:`.locate.prolongation_matrix`):
 #: the flow only brings the boundary near the target, which snapping then finishes.
 COARSE = {f"{s}-{z}": f"{s}-{SIZES[0]}" for s in SHAPES for z in SIZES[1:]}
@@ -224,6 +238,15 @@ def load_refinement(name: str) -> tuple[str, Refinement]:
             f"(refined templates: {', '.join(NESTED)})"
         )
     return NESTED[key], _refinement(key)
+
+
+def refined_from(fine: str, coarse: str) -> bool:
+    """Whether the built-in template ``fine`` is ``coarse`` or refined from it through
+    :data:`NESTED` (names or aliases)."""
+    name, target = _canonical(fine), _canonical(coarse)
+    while name != target and name in NESTED:
+        name = NESTED[name]
+    return name == target
 
 
 def prolongation(fine: str, coarse: str | None = None) -> sp.csr_matrix:
