@@ -93,9 +93,8 @@ def test_facets_are_the_outward_boundary(request, name):
 
 @pytest.mark.parametrize("name", FITS)
 def test_no_boundary_facet_is_folded_against_the_target(request, name):
-    # The boundary map's own output still has such facets on the phantom (see FOLD_REASON in
-    # test_boundary_map); letting rim vertices slide along their rims lets the final
-    # optimisation unfold them.
+    # The boundary map's relaxation and coverage pulls undo their moves around any facet they
+    # turn over (test_boundary_map); this checks the whole fit's output.
     rec = request.getfixturevalue(name)
     res, surf = rec.result, rec.target.surface
     # The target's normal at the point nearest each facet's centre; where that point is on an
