@@ -73,12 +73,14 @@ RECIPES = {
 }
 #: Optimisation sweeps for the shipped templates (the optimiser stops earlier once converged).
 ITERATIONS = 20
-#: The prolate templates are graded: near their surface, in a cap round each end of the long
-#: axis (where the placement puts the base and the apex), the gmsh size is this many times
+#: The prolate 27.6k templates are graded: near their surface, in a cap round each end of the
+#: long axis (where the placement puts the base and the apex), the gmsh size is this many times
 #: finer. Fitted one by one on the uniform 27.6k spheroids, 22 of the phantom's 34 frames met
 #: every floor; the others missed where a feature is finer than the boundary's edges (2.5 % of
 #: L): the ridge between the aortic and mitral rims (about 2 % of L in radius) and pointed
-#: apices. With this grading (and 30 relaxation passes, ``snap.relax``) all 34 do.
+#: apices. With this grading 31 do, and every frame's largest gap is below 0.9 % of L; the
+#: misses are single poor cells by the aortic rim. (Other caps, 1.4 and 1.45 times finer,
+#: tried with a graded 3.8k companion: 30-33 of the 34.)
 POLE_REFINEMENT = 1.3
 #: The caps: fully refined within this distance of each pole along the long axis, then back
 #: to the uniform size over :data:`POLE_RAMP` (template units, the length scale L is 2), so
