@@ -79,8 +79,8 @@ ITERATIONS = 20
 #: every floor; the others missed where a feature is finer than the boundary's edges (2.5 % of
 #: L): the ridge between the aortic and mitral rims (about 2 % of L in radius) and pointed
 #: apices. With this grading 31 do, and every frame's largest gap is below 0.9 % of L; the
-#: misses are single poor cells by the aortic rim. (Other caps, 1.4 and 1.45 times finer,
-#: tried with a graded 3.8k companion: 30-33 of the 34.)
+#: misses are poor cells at that ridge, 3 % of L from the aortic rim. (Other caps, 1.4 and
+#: 1.45 times finer, tried with a graded 3.8k companion: 30-33 of the 34.)
 POLE_REFINEMENT = 1.3
 #: The caps: fully refined within this distance of each pole along the long axis, then back
 #: to the uniform size over :data:`POLE_RAMP` (template units, the length scale L is 2), so
