@@ -253,15 +253,18 @@ def test_the_end_systolic_apex_is_covered_at_the_default_size(phantom_sample):
     assert res.report["fit"]["hausdorff_target_to_mesh_rel"] <= 0.01
 
 
-def test_no_facet_spans_from_rim_to_rim_where_the_orifices_are_close(phantom_sample, quick):
+@pytest.mark.parametrize("template", ["auto-3.8k", "auto"])
+def test_no_facet_spans_from_rim_to_rim_where_the_orifices_are_close(phantom_sample, template):
     # The hard variant whose mitral and aortic rims come within 1.6 % of D of each other,
     # closer than an edge: a facet with its corners on both rims cut the wall's ridge between
-    # them (1.5 % of D at 27.6k). A row of wall vertices stays between the rims.
+    # them (1.5 % of D at 27.6k). A row of wall vertices stays between the rims. The graded
+    # 27.6k template's edges there are shorter than its mean: counted in mean edges, the
+    # rims were far enough apart to need no row, and 8 facets spanned them.
     from lvstudio.api import load_target
 
     close = phantom_sample.path.with_name("hard_close_orifices.off")
     target = load_target(close, faces=_lv_faces(close))
-    bnd, bmap = _placed_map(target, quick["template"])
+    bnd, bmap = _placed_map(target, template)
     rim_tag = np.where(bmap.rim, bmap.region, -1)[bnd.local]
     all_rim = bmap.rim[bnd.local].all(axis=1)
     assert not (all_rim & (np.ptp(rim_tag, axis=1) > 0)).any()
