@@ -63,7 +63,8 @@ from lvstudio.engine.tetmesh import TetMesh  # noqa: E402
 #: shape -> (gmsh mesh size of the coarse mesh, gmsh 2D algorithm); chosen among h = 0.205 to
 #: 0.225 and algorithms 5 (Delaunay) / 6 (Frontal-Delaunay) for the best minimum quality of the
 #: 3.8k template with ~3.8k-4k vertices (gmsh's counts jump with h; algorithm 6 fails on the
-#: k = 3 surface), before the spheroids were graded (they now have 4.5k-5k).
+#: k = 3 surface). The graded meshes of that class that the spheroids' 27.6k templates refine
+#: have 4.5k-5k.
 RECIPES = {
     "ball": (0.213, 5),
     "prolate1.5": (0.213, 5),
