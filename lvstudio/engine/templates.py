@@ -267,10 +267,10 @@ def prolongation(fine: str, coarse: str | None = None) -> sp.csr_matrix:
     target = _canonical(coarse) if coarse is not None else coarse_companion(name)
     if target is None:
         raise InputError(f"template {str(fine)!r} has no coarse companion")
+    if not refined_from(name, target):
+        raise InputError(f"template {str(fine)!r} is not refined from {target!r}")
     P = sp.identity(load_template(name).n_points, format="csr")
     while name != target:
-        if name not in NESTED:
-            raise InputError(f"template {str(fine)!r} is not refined from {target!r}")
         parent, ref = load_refinement(name)
         nc, ne = ref.n_coarse, len(ref.edge_parents)
         rows = np.concatenate([np.arange(nc), np.repeat(nc + np.arange(ne), 2)])
