@@ -42,6 +42,12 @@ def shape_of(name):
     return name.rsplit("-", 1)[0]
 
 
+def boundary_edges(m: TetMesh) -> np.ndarray:
+    """(k, 2) the distinct edges of the boundary facets, each sorted."""
+    f = m.boundary_facets()
+    return np.unique(np.sort(f[:, [[0, 1], [1, 2], [2, 0]]].reshape(-1, 2), axis=1), axis=0)
+
+
 def radius(points, shape):
     """Normalised radius: 1 on the shape's analytic surface, < 1 inside."""
     u = points / semi_axes(shape)
@@ -80,9 +86,7 @@ def test_shipped_template_is_its_analytic_shape(name):
     if SHAPES[shape] > 1:
         assert abs(directions[0, 0]) > 0.9999  # the long axis is x
     # A closed, connected boundary surface of genus 0.
-    f = m.boundary_facets()
-    e = np.unique(np.sort(f[:, [[0, 1], [1, 2], [2, 0]]].reshape(-1, 2), axis=1), axis=0)
-    assert len(b) - len(e) + len(f) == 2
+    assert len(b) - len(boundary_edges(m)) + len(m.boundary_facets()) == 2
 
 
 @pytest.mark.parametrize("name", SHIPPED)
@@ -91,8 +95,7 @@ def test_27k_spheroids_are_finer_round_their_poles(name):
     gmsh's size; the ball and the 3.8k templates are uniform."""
     shape = shape_of(name)
     m = load_template(name)
-    f = m.boundary_facets()
-    e = np.unique(np.sort(f[:, [[0, 1], [1, 2], [2, 0]]].reshape(-1, 2), axis=1), axis=0)
+    e = boundary_edges(m)
     x = m.points[e].mean(axis=1)[:, 0]
     length = np.linalg.norm(np.diff(m.points[e], axis=1)[:, 0], axis=1)
     a = semi_axes(shape)[0]
