@@ -40,6 +40,12 @@ class Tolerances:
     #: Mesh optimisation leaves a vertex where a Newton step would lower its energy (the sum of
     #: ``1/mu`` over its cells) by less than this fraction.
     optimize_rtol: float = 1e-4
+    #: A flip (:mod:`~lvstudio.engine.flips`) is taken only if it raises the minimum quality of
+    #: the cells it replaces by more than this.
+    flip_gain: float = 1e-6
+    #: A flip changes the boundary only where the old and new facets are within this angle
+    #: (degrees) of coplanar.
+    flip_crease: float = 10.0
 
 
 TOL = Tolerances()
