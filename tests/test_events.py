@@ -109,3 +109,12 @@ def test_closing_the_generator_cancels_the_fit(phantom_target, quick):
     assert seen == ["placement", "background", "distance", "edge_map", "gvf"]
     with pytest.raises(StopIteration):
         next(gen)
+
+
+def test_the_smooth_event_has_the_cells_and_facets_of_the_result(phantom_fit):
+    smooth = next(e for e in phantom_fit.events if e.stage == "smooth")
+    res = phantom_fit.result
+    np.testing.assert_array_equal(smooth.arrays["tets"], res.mesh.tets)
+    np.testing.assert_array_equal(smooth.arrays["facets"], res.facets)
+    assert smooth.arrays["quality"].shape == (res.mesh.n_tets,)
+    assert len(res.facet_tags) == len(res.facets)

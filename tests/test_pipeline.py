@@ -244,3 +244,22 @@ def test_rotated_target_gives_the_rotated_mesh(rotated):
     # must follow closely, all but a few within a tenth of L.
     assert np.median(d) <= 1e-2 * L
     assert np.percentile(d, 99) <= 0.1 * L
+
+
+def tag_areas(res) -> dict[int, float]:
+    f = res.mesh.points[res.facets]
+    a = 0.5 * np.linalg.norm(np.cross(f[:, 1] - f[:, 0], f[:, 2] - f[:, 0]), axis=1)
+    return {int(t): float(a[res.facet_tags == t].sum()) for t in np.unique(res.facet_tags)}
+
+
+def test_flips_raise_the_worst_cell_and_keep_the_boundary_and_its_regions(phantom_fit, quick):
+    res = phantom_fit.result
+    assert sum(f["flips"] for f in res.report["flips"]) > 0
+    plain = fit(phantom_fit.target, overrides=quick | {"smooth.flips": False})
+    assert plain.report["flips"] == []
+    assert res.mesh.n_tets != plain.mesh.n_tets or (res.mesh.tets != plain.mesh.tets).any()
+    assert res.quality.min() > plain.quality.min()
+    # The same vertices on the boundary (the flips move none), the regions the same area.
+    np.testing.assert_array_equal(np.unique(res.facets), np.unique(plain.facets))
+    for tag, area in tag_areas(plain).items():
+        assert tag_areas(res)[tag] == pytest.approx(area, rel=1e-3)

@@ -182,6 +182,11 @@ class SmoothParams:
     """Stage 10: quality optimisation that never lowers the minimum quality."""
 
     iterations: int = _p(5, "quality-smoothing passes over the interior vertices", "", 0, 1000)
+    flips: bool = _p(
+        True,
+        "then flip the edges and faces of the poorest cells (the mesh then has other cells "
+        "than the template; a series flips its first frame only, the others keep its cells)",
+    )
 
 
 @dataclass(frozen=True)

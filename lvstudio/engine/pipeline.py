@@ -15,7 +15,8 @@ gvf           ``U (n_bg, 3)``
 flow          ``points (n, 3)``, ``quality (m,)``; ``scalars``: volume, min/mean quality,
               fit mean/max, tau, max move (one event per step)
 snap          ``points``, ``quality`` of the fine mesh, boundary on the target
-smooth        ``points``, ``quality`` after quality optimisation
+smooth        ``points``, ``quality`` after quality optimisation, and ``tets``, ``facets``
+              (the flips change the cells)
 done          ``points``, ``quality``, ``fit_error (n,)``, ``facet_tags (b,)``
 ============  ==========================================================================
 
@@ -45,6 +46,7 @@ from .eikonal import solve_eikonal
 from .errors import FitError, ParameterError
 from .events import Event
 from .extension import extend_in_increments
+from .flips import flip_poor_cells
 from .flow import BoundaryTopology, gvf_flow
 from .grid import BoxGrid
 from .gvf import solve_gvf
@@ -70,8 +72,11 @@ _WORST_BELOW = 0.3
 #: ... with the energy sum (1/mu)^p at this power (the worst cell of each vertex weighs most),
 _WORST_POWER = 8.0
 #: ... for at most this many rounds, and stops when a round raises the minimum by less.
-_WORST_ROUNDS = 8
+_WORST_ROUNDS = 4
 _WORST_GAIN = 1e-3
+#: Rounds of flipping the cells below this quality and optimising their vertices again.
+_FLIP_BELOW = 0.25
+_FLIP_ROUNDS = 2
 #: In that pass the boundary vertices of cells below this quality slide, pinned ones too.
 _RELEASE_BELOW = 0.2
 #: A smoothing pass may widen a probe's gap up to this many mean boundary edges where it is
@@ -267,7 +272,14 @@ def _default_events(target: Target, params: FitParams, given: TetMesh | None):
             meta={"mesh": "fine", "volume_offset": offset, "cover": cover, **ext_info},
         )
         slide = None if bmap is None else bmap.sliding(bnd.vertices, mesh.n_points, offset)
-        mesh = optimise(mesh, params, slide, probes(target.surface))
+        flips = None
+        if params.smooth.flips and given is None:
+            # A given mesh is kept as it is (a previous frame's cells, say).
+            if facet_tags is None:
+                facet_tags = tag_facets(mesh, mesh.boundary_facets(), target, dist)
+            flips = Flips(facet_tags)
+        mesh = optimise(mesh, params, slide, probes(target.surface), flips)
+        facet_tags = facet_tags if flips is None else flips.tags
         if not ext_info["folded"]:
             # Without a fold both paths are the same.
             attempts = [a for a in attempts if a[0] != cover]
@@ -286,6 +298,7 @@ def _default_events(target: Target, params: FitParams, given: TetMesh | None):
             "cover": cover,
             **ext_info,
         },
+        "flips": [] if flips is None else flips.taken,
         "background": bg_info,
     }
     return (
@@ -334,12 +347,14 @@ def _boundary_positions(fine, bnd, flowed, target, dist, params, cover):
     return xb, None, None
 
 
-def optimise(mesh: TetMesh, params: FitParams, slide=None, probe=None) -> TetMesh:
+def optimise(mesh: TetMesh, params: FitParams, slide=None, probe=None, flip=None) -> TetMesh:
     """Untangle (if needed) and smooth the interior; with ``slide = (mask, projector)`` the
     boundary vertices of poor cells may slide on their own region of the target too (the
     rest stay where the boundary map put them, which is what covers the target). With the
     target's ``probe (p, 3)`` (:func:`~lvstudio.engine.coverage.probes`) the smoothing's
-    slides keep them covered; untangling may uncover them, validity comes first."""
+    slides keep them covered; untangling may uncover them, validity comes first. With
+    ``flip(mesh) -> mesh`` (a :class:`Flips`), a valid result has its poorest cells flipped
+    and their vertices optimised again, for :data:`_FLIP_ROUNDS` rounds."""
     bnd_v = mesh.boundary_vertices()
     free = np.ones(mesh.n_points, dtype=bool)
     free[bnd_v] = False
@@ -382,21 +397,46 @@ def optimise(mesh: TetMesh, params: FitParams, slide=None, probe=None) -> TetMes
                 mesh, free, params.smooth.iterations, project=keeping_cover(project, mesh)
             )
         q = mean_ratio(mesh.points, mesh.tets)
-    if params.smooth.iterations and (q > 0).all():
-        if slide is not None:
-            # The boundary vertices of the very worst cells slide too, pinned ones included:
-            # where a crease of the target is finer than the template (the phantom's aortic
-            # lip at 3.8k), the worst cells have only pinned vertices to move.
-            poorest = np.zeros(mesh.n_points, dtype=bool)
-            poorest[mesh.tets[q < _RELEASE_BELOW].ravel()] = True
-            free = free | (poorest & ~interior)
-        # Off the leash: on the 160-degree cap the worst cell's released vertices had to go
-        # farther (min quality 0.196 leashed, 0.207 not).
-        unleashed = None if slide is None else slide[1]
-        mesh = _raise_minimum(
-            mesh, q, free, lambda m: keeping_cover(unleashed, m), params.smooth.iterations
-        )
+    if not (params.smooth.iterations and (q > 0).all()):
+        return mesh
+    mesh = _polish(mesh, q, free, interior, slide, keeping_cover, params.smooth.iterations)
+    for _ in range(_FLIP_ROUNDS if flip is not None else 0):
+        flipped = flip(mesh)
+        if flipped is mesh:
+            break
+        q = mean_ratio(flipped.points, flipped.tets)
+        mesh = _polish(flipped, q, free, interior, slide, keeping_cover, params.smooth.iterations)
     return mesh
+
+
+class Flips:
+    """The flip pass of a fit (:func:`~lvstudio.engine.flips.flip_poor_cells` on the cells
+    below :data:`_FLIP_BELOW`), keeping the boundary facets' ``tags`` up to date."""
+
+    def __init__(self, tags: np.ndarray):
+        self.tags = tags
+        self.taken: list[dict] = []
+
+    def __call__(self, mesh: TetMesh) -> TetMesh:
+        out, self.tags, info = flip_poor_cells(mesh, self.tags, _FLIP_BELOW)
+        self.taken.append(info.to_dict())
+        return out
+
+
+def _polish(mesh, q, free, interior, slide, keeping_cover, iterations: int) -> TetMesh:
+    """The last pass of :func:`optimise`: :func:`_raise_minimum` with the boundary vertices
+    of the very worst cells released as well."""
+    if slide is not None:
+        # The boundary vertices of the very worst cells slide too, pinned ones included:
+        # where a crease of the target is finer than the template (the phantom's aortic
+        # lip at 3.8k), the worst cells have only pinned vertices to move.
+        poorest = np.zeros(mesh.n_points, dtype=bool)
+        poorest[mesh.tets[q < _RELEASE_BELOW].ravel()] = True
+        free = free | (poorest & ~interior)
+    # Off the leash: on the 160-degree cap the worst cell's released vertices had to go
+    # farther (min quality 0.196 leashed, 0.207 not).
+    unleashed = None if slide is None else slide[1]
+    return _raise_minimum(mesh, q, free, lambda m: keeping_cover(unleashed, m), iterations)
 
 
 def _raise_minimum(mesh: TetMesh, q: np.ndarray, free: np.ndarray, project_for, iterations: int):
@@ -446,7 +486,12 @@ def finish_events(
         "smooth",
         f"optimised: min quality {q.min():.3f}, mean {q.mean():.3f}",
         0.9,
-        arrays={"points": mesh.points, "quality": q},
+        arrays={
+            "points": mesh.points,
+            "quality": q,
+            "tets": mesh.tets,
+            "facets": mesh.boundary_facets(),
+        },
         meta={"mesh": "fine"},
     )
     result = _finish(mesh, q, target, dist, params, clock, outcome, history, facet_tags)

@@ -387,7 +387,8 @@ class Parameters:
 
 @dataclass
 class MeshState:
-    """The template as last drawn: connectivity from ``placement``, points from later steps."""
+    """The template as last drawn: connectivity from ``placement`` (or the ``smooth`` step,
+    whose flips change it), points from later steps."""
 
     points: np.ndarray
     tets: np.ndarray
@@ -525,6 +526,9 @@ class RunModel:
             if mesh is not None:
                 mesh.points = a["points"]
                 mesh.quality = a.get("quality", mesh.quality)
+                # The optimisation's flips change the cells (and may change the facets).
+                mesh.tets = a.get("tets", mesh.tets)
+                mesh.facets = a.get("facets", mesh.facets)
                 self.mesh_level = level
                 aspects.add("mesh")
             if ev.stage == "flow":

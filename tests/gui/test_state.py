@@ -274,3 +274,18 @@ def test_fitted_mesh_reads_back_what_write_volume_mesh_wrote(tmp_path):
 
 def test_lv_range_constant_matches_the_sample_header():
     assert load_frame(CT).lv_part().ranges == LV
+
+
+def test_the_smooth_step_brings_the_cells_its_flips_made():
+    run = RunModel()
+    pts = np.array([[0, 0, 1.2], [0, 0, -1.2], [0, 1, 0], [-0.87, -0.5, 0], [0.87, -0.5, 0]])
+    three = np.array([[0, 1, 3, 2], [0, 1, 4, 3], [0, 1, 2, 4]])
+    two = np.array([[0, 2, 3, 4], [1, 2, 4, 3]])
+    placed = {"points": pts, "tets": three, "facets": three[:, :3]}
+    run.apply([_msg("started"), _msg("stage", Event("placement", "placed", 0.05, arrays=placed))])
+    flipped = {"points": pts, "quality": np.ones(2), "tets": two, "facets": two[:, 1:]}
+    aspects = run.apply([_msg("stage", Event("smooth", "optimised", 0.9, arrays=flipped))])
+    assert "mesh" in aspects
+    np.testing.assert_array_equal(run.mesh.tets, two)
+    np.testing.assert_array_equal(run.mesh.facets, two[:, 1:])
+    assert len(run.mesh.quality) == len(run.mesh.tets)
