@@ -136,8 +136,14 @@ def test_flipping_a_shaken_ball_keeps_a_valid_ball_and_raises_its_worst_cells(sh
     assert (q1 < 0.4).sum() < (q0 < 0.4).sum()
     # The same vertices fill the same ball: every vertex is used, every face has one cell on
     # each side or is on the boundary (and the boundary is closed), and it is still a ball.
-    assert np.array_equal(np.unique(out.tets), np.arange(shaken.n_points))
-    assert euler_characteristic(out.tets) == 1
+    # Contractions leave their merged-away vertices unused, and only interior ones.
+    unused = np.setdiff1d(np.arange(shaken.n_points), out.tets)
+    assert len(unused) == info.contractions
+    assert not np.isin(unused, shaken.boundary_vertices()).any()
+    small = out.compacted()
+    assert small.n_points == shaken.n_points - info.contractions
+    assert small.volume == pytest.approx(out.volume, rel=1e-12)
+    assert euler_characteristic(small.tets) == 1
     assert len(boundary_facets(out.tets)) == len(shaken.boundary_facets())
     assert out.volume == pytest.approx(shaken.volume, rel=1e-3)
     # The boundary's regions keep their area.
@@ -148,6 +154,21 @@ def test_flipping_a_shaken_ball_keeps_a_valid_ball_and_raises_its_worst_cells(sh
 def area(mesh: TetMesh, which: np.ndarray) -> float:
     f = mesh.points[mesh.boundary_facets()[which]]
     return 0.5 * np.linalg.norm(np.cross(f[:, 1] - f[:, 0], f[:, 2] - f[:, 0]), axis=1).sum()
+
+
+def test_an_interior_vertex_crowding_a_neighbour_is_merged_into_it():
+    ball = load_template("ball-3.8k")
+    inner = np.setdiff1d(np.arange(ball.n_points), ball.boundary_vertices())
+    edges = unique_edges(ball.tets)
+    u, v = edges[np.isin(edges, inner).all(axis=1)][0]
+    pts = ball.points.copy()
+    pts[v] = pts[u] + 0.05 * (pts[v] - pts[u])
+    crowded = ball.with_points(pts)
+    out, _, info = flip_poor_cells(crowded, np.zeros(len(ball.boundary_facets()), int), 0.3)
+    assert info.contractions >= 1
+    assert not np.isin([u, v], out.tets).all()
+    assert out.quality().min() > 2 * crowded.quality().min()
+    assert out.volume == pytest.approx(ball.volume, rel=1e-12)
 
 
 def test_flipping_is_deterministic_and_does_nothing_above_the_threshold(shaken):

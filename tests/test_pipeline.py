@@ -9,6 +9,7 @@ from __future__ import annotations
 import meshio
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from lvstudio.api import fit
@@ -239,9 +240,13 @@ def test_rotated_target_gives_the_same_worst_cell(rotated):
 def test_rotated_target_gives_the_rotated_mesh(rotated):
     rec, moved, move = rotated
     L = rec.target.length_scale
-    d = np.linalg.norm(moved.mesh.points - move(rec.result.mesh.points), axis=1)
+    # The flips and contractions of the two fits need not be the same, so their vertices are
+    # compared as sets: each one's distance to the nearest of the other mesh's.
+    a, b = moved.mesh.points, move(rec.result.mesh.points)
+    d = np.concatenate([cKDTree(a).query(b)[0], cKDTree(b).query(a)[0]])
     # The background grid stays axis-aligned, so the rotated fit is not exact: most vertices
     # must follow closely, all but a few within a tenth of L.
+    assert abs(len(a) - len(b)) <= 0.01 * len(a)
     assert np.median(d) <= 1e-2 * L
     assert np.percentile(d, 99) <= 0.1 * L
 
@@ -259,7 +264,11 @@ def test_flips_raise_the_worst_cell_and_keep_the_boundary_and_its_regions(phanto
     assert plain.report["flips"] == []
     assert res.mesh.n_tets != plain.mesh.n_tets or (res.mesh.tets != plain.mesh.tets).any()
     assert res.quality.min() > plain.quality.min()
-    # The same vertices on the boundary (the flips move none), the regions the same area.
-    np.testing.assert_array_equal(np.unique(res.facets), np.unique(plain.facets))
+    # As many vertices on the boundary (a contraction merges interior ones only), the
+    # regions the same area.
+    assert len(np.unique(res.facets)) == len(np.unique(plain.facets))
+    assert res.mesh.n_points == plain.mesh.n_points - res.report["flips"][0]["contractions"] - (
+        res.report["flips"][1]["contractions"] if len(res.report["flips"]) > 1 else 0
+    )
     for tag, area in tag_areas(plain).items():
         assert tag_areas(res)[tag] == pytest.approx(area, rel=1e-3)

@@ -1,13 +1,18 @@
-"""Topological improvement of the poorest cells: edge removal and face removal (2-3) flips.
+"""Topological improvement of the poorest cells: edge removal, face removal (2-3) and edge
+contraction.
 
 Moving vertices cannot mend a cell whose shape is fixed by its connectivity. An example is a
 sliver on a flat stretch of the boundary, across an edge that only two cells share: its
 vertices are held on the target, and no position of them inside the target unflattens it.
-Replacing the cells round one of its edges or faces by a better set on the same vertices can
+Another is two interior vertices crowded into a narrow wedge of the target, whose every
+shared cell is flat. Replacing the cells round one of its edges or faces by a better set
 (Shewchuk, "Two discrete optimization algorithms for the topological improvement of
 tetrahedral meshes", 2002; Klingner & Shewchuk, "Aggressive tetrahedral mesh improvement",
-2007). No vertex moves, and a flip is taken only if the worst of its new cells is better than
-the worst of the cells it replaces, so the minimum quality cannot fall.
+2007), or merging an interior vertex into a neighbour, can. A change is taken only if the
+worst of its new cells is better than the worst of the cells it replaces, so the minimum
+quality cannot fall. Only contractions move a vertex (the merged one, to the edge's
+midpoint, when both ends are interior); the vertex merged away is left in no cell
+(:meth:`~lvstudio.engine.tetmesh.TetMesh.compacted` drops it).
 
 Edge removal. The ``m`` cells round an edge ``ab`` are ``(a, b, c_i, c_{i+1})`` for the
 consecutive vertices of its link: a cycle ``c_0 .. c_{m-1}`` if ``ab`` is interior, a path
@@ -25,6 +30,10 @@ too. The surface then keeps its regions, its rims and, to within that angle, its
 
 Face removal. The two cells on an interior face ``pqr``, with apexes ``d`` and ``e``, become
 the three cells round the new edge ``de``.
+
+Edge contraction. Interior vertex ``v`` is merged into its neighbour ``u`` where the links
+of ``u`` and ``v`` meet exactly in the link of ``uv`` (the link condition), so that the
+merged star fills the region of the two stars once.
 """
 
 from __future__ import annotations
@@ -58,19 +67,21 @@ _FACE_BEFORE = {p[3]: p[:3] for p in _even_permutations() if p[0] == min(p[:3])}
 
 @dataclass(frozen=True)
 class FlipInfo:
-    """What :func:`flip_poor_cells` did: flips taken (edge removals, of them on the boundary,
-    face removals), the rounds, and the minimum quality before and after."""
+    """What :func:`flip_poor_cells` did: the changes taken (edge removals, of them on the
+    boundary, face removals, contractions), the rounds, and the minimum quality before and
+    after."""
 
     edges: int
     boundary_edges: int
     faces: int
+    contractions: int
     rounds: int
     min_before: float
     min_after: float
 
     @property
     def flips(self) -> int:
-        return self.edges + self.faces
+        return self.edges + self.faces + self.contractions
 
     def to_dict(self) -> dict:
         return {
@@ -78,6 +89,7 @@ class FlipInfo:
             "edge_removals": self.edges,
             "boundary_edge_removals": self.boundary_edges,
             "face_removals": self.faces,
+            "contractions": self.contractions,
             "rounds": self.rounds,
             "min_quality_before": self.min_before,
             "min_quality_after": self.min_after,
@@ -90,7 +102,9 @@ class _Cells:
     and those it gained (``gained``)."""
 
     def __init__(self, points: np.ndarray, tets: np.ndarray, facets: np.ndarray, tags):
-        self.points = points
+        self.points = points.copy()
+        self.inside = np.ones(len(points), dtype=bool)
+        self.inside[facets.ravel()] = False
         self.tets = tets.copy()
         self.q = mean_ratio(points, tets)
         self.alive = np.ones(len(tets), dtype=bool)
@@ -128,6 +142,7 @@ class _Cells:
         return self.tried.get(c, -1) < self.changed[self.tets[c]].max()
 
     def replace(self, old: list[int], new: np.ndarray, q: np.ndarray) -> None:
+        """Cells ``new (k, 4)`` of quality ``q (k,)`` in place of the cells ``old``."""
         self.flips += 1
         self.changed[self.tets[old].ravel()] = self.flips
         self.alive[old] = False
@@ -143,10 +158,13 @@ class _Cells:
         return self.tets[self.alive]
 
 
-def _quality(points: np.ndarray, cells: np.ndarray) -> np.ndarray:
-    """(k,) mean ratio of a few ``cells (k, 4)``, computed on their own corners (:func:`mean_ratio`
-    lays out all of ``points`` first)."""
-    return mean_ratio(points[cells.ravel()], np.arange(cells.size).reshape(-1, 4))
+def _quality(points: np.ndarray, cells: np.ndarray, moved=None) -> np.ndarray:
+    """(k,) mean ratio of a few ``cells (k, 4)`` (with vertex ``moved[0]`` at ``moved[1]``),
+    computed on their own corners (:func:`mean_ratio` lays out all of ``points`` first)."""
+    corners = points[cells.ravel()]
+    if moved is not None:
+        corners[cells.ravel() == moved[0]] = moved[1]
+    return mean_ratio(corners, np.arange(cells.size).reshape(-1, 4))
 
 
 def _link(cells: _Cells, ring: list[int], a: int, b: int) -> tuple[list[int], bool] | None:
@@ -223,6 +241,8 @@ class _Flip:
     facets: dict[tuple[int, ...], int]
     gone: list[tuple[int, ...]]
     kind: str
+    #: a vertex that moves, and where to (a contraction's)
+    moved: tuple[int, np.ndarray] | None = None
 
 
 def _outward(points: np.ndarray, tri, inside: int) -> np.ndarray:
@@ -322,10 +342,47 @@ def _face_removal(cells: _Cells, c: int, d: int) -> _Flip | None:
     return _Flip([c, other[0]], new, qn, float(qn.min()) - old_min, {}, [], "face")
 
 
+def _link_of(cells: _Cells, star: list[int], v: int) -> tuple[set, set, set]:
+    """The vertices, edges and triangles of the link of ``v``, whose cells are ``star``."""
+    tris = {frozenset(cells.cell(c)) - {v} for c in star}
+    edges = {frozenset(e) for t in tris for e in itertools.combinations(t, 2)}
+    return set().union(*tris), edges, tris
+
+
+def _contraction(cells: _Cells, u: int, v: int) -> _Flip | None:
+    """Interior vertex ``v`` merged into ``u``: at ``u``, or half way if ``u`` is interior too.
+
+    Taken only where the links of ``u`` and ``v`` meet in the link of the edge (the link
+    condition: the merged vertex's cells then fill the same region once over).
+    """
+    if not cells.inside[v]:
+        return None
+    star_u, star_v = cells.around(u), cells.around(v)
+    both = set(star_u) & set(star_v)
+    vu, eu, tu = _link_of(cells, star_u, u)
+    vv, ev, tv = _link_of(cells, star_v, v)
+    ring = [frozenset(cells.cell(c)) - {u, v} for c in both]
+    if (vu & vv) != set().union(*ring) or (eu & ev) != set(ring) or (tu & tv):
+        return None
+    kept = [cells.cell(c) for c in star_u if c not in both]
+    moved = [tuple(u if w == v else w for w in cells.cell(c)) for c in star_v if c not in both]
+    new = np.array(kept + moved, dtype=np.int64)
+    old = sorted(set(star_u) | set(star_v))
+    old_min = float(cells.q[old].min())
+    places = [cells.points[u]]
+    if cells.inside[u]:
+        places.append(0.5 * (cells.points[u] + cells.points[v]))
+    x, q = max(((x, _quality(cells.points, new, (u, x))) for x in places), key=lambda p: p[1].min())
+    if q.min() <= old_min + TOL.flip_gain:
+        return None
+    return _Flip(old, new, q, float(q.min()) - old_min, {}, [], "contraction", (u, x))
+
+
 def _best_flip(cells: _Cells, c: int) -> _Flip | None:
     t = cells.cell(c)
     found = [_edge_removal(cells, a, b) for a, b in itertools.combinations(t, 2)]
     found += [_face_removal(cells, c, d) for d in t]
+    found += [_contraction(cells, a, b) for a, b in itertools.permutations(t, 2)]
     found = [f for f in found if f is not None]
     return max(found, key=lambda f: f.gain, default=None)
 
@@ -333,14 +390,16 @@ def _best_flip(cells: _Cells, c: int) -> _Flip | None:
 def flip_poor_cells(
     mesh: TetMesh, facet_tags: np.ndarray, below: float, rounds: int = 4
 ) -> tuple[TetMesh, np.ndarray, FlipInfo]:
-    """Flip round the cells of quality below ``below`` while that raises their quality.
+    """Flip round the cells of quality below ``below`` while that raises their quality, for
+    at most ``rounds`` passes over them (poorest first).
 
-    ``facet_tags (b,)`` are the tags of ``mesh.boundary_facets()``; returns the mesh (same
-    points, new cells), the tags of its boundary facets and what was done.
+    ``facet_tags (b,)`` are the tags of ``mesh.boundary_facets()``. Returns the mesh (the
+    same vertices, contracted ones moved or left unused; new cells), the tags of its
+    boundary facets and what was done; ``mesh`` itself if nothing was.
     """
     cells = _Cells(mesh.points, mesh.tets, mesh.boundary_facets(), facet_tags)
     before = float(cells.q.min())
-    counts = {"edge": 0, "boundary edge": 0, "face": 0}
+    counts = {"edge": 0, "boundary edge": 0, "face": 0, "contraction": 0}
     done = 0
     while done < rounds:
         done += 1
@@ -354,6 +413,8 @@ def flip_poor_cells(
             flip = _best_flip(cells, c)
             if flip is None:
                 continue
+            if flip.moved is not None:
+                cells.points[flip.moved[0]] = flip.moved[1]
             cells.replace(flip.old, flip.new, flip.q)
             for f in flip.gone:
                 del cells.tags[f]
@@ -362,7 +423,7 @@ def flip_poor_cells(
             taken += 1
         if not taken:
             break
-    out = TetMesh(mesh.points, cells.living()) if sum(counts.values()) else mesh
+    out = TetMesh(cells.points, cells.living()) if sum(counts.values()) else mesh
     facets = out.boundary_facets()
     tags = np.array([cells.tags[tuple(sorted(f))] for f in facets.tolist()], dtype=np.int32)
     q = cells.q[cells.alive].min()
@@ -370,6 +431,7 @@ def flip_poor_cells(
         counts["edge"] + counts["boundary edge"],
         counts["boundary edge"],
         counts["face"],
+        counts["contraction"],
         done,
         before,
         float(q),

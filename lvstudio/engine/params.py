@@ -184,8 +184,9 @@ class SmoothParams:
     iterations: int = _p(5, "quality-smoothing passes over the interior vertices", "", 0, 1000)
     flips: bool = _p(
         True,
-        "then flip the edges and faces of the poorest cells (the mesh then has other cells "
-        "than the template; a series flips its first frame only, the others keep its cells)",
+        "then flip the edges and faces of the poorest cells and merge crowded interior "
+        "vertices (the mesh then has other cells than the template; a series does so on its "
+        "first frame only, the others keep its cells)",
     )
 
 

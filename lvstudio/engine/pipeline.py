@@ -278,7 +278,7 @@ def _default_events(target: Target, params: FitParams, given: TetMesh | None):
             if facet_tags is None:
                 facet_tags = tag_facets(mesh, mesh.boundary_facets(), target, dist)
             flips = Flips(facet_tags)
-        mesh = optimise(mesh, params, slide, probes(target.surface), flips)
+        mesh = optimise(mesh, params, slide, probes(target.surface), flips).compacted()
         facet_tags = facet_tags if flips is None else flips.tags
         if not ext_info["folded"]:
             # Without a fold both paths are the same.
@@ -404,8 +404,10 @@ def optimise(mesh: TetMesh, params: FitParams, slide=None, probe=None, flip=None
         flipped = flip(mesh)
         if flipped is mesh:
             break
-        q = mean_ratio(flipped.points, flipped.tets)
-        mesh = _polish(flipped, q, free, interior, slide, keeping_cover, params.smooth.iterations)
+        mesh, q = flipped, mean_ratio(flipped.points, flipped.tets)
+        # A contraction leaves the vertex it merged away in no cell: it no longer moves.
+        free = free & np.isin(np.arange(mesh.n_points), mesh.tets)
+        mesh = _polish(mesh, q, free, interior, slide, keeping_cover, params.smooth.iterations)
     return mesh
 
 

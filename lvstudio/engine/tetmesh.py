@@ -46,6 +46,16 @@ class TetMesh:
         object.__setattr__(out, "_topology", self._topology)
         return out
 
+    def compacted(self) -> TetMesh:
+        """Without the vertices that no cell uses (the ones an edge contraction merged away),
+        the others renumbered in their order; ``self`` if every vertex is used."""
+        used = np.zeros(self.n_points, dtype=bool)
+        used[self.tets.ravel()] = True
+        if used.all():
+            return self
+        index = np.cumsum(used) - 1
+        return TetMesh(self.points[used], index[self.tets])
+
     @property
     def n_points(self) -> int:
         return len(self.points)
