@@ -19,7 +19,9 @@ from lvstudio.engine.errors import LVStudioError
 SUBCOMMANDS = ["info", "extract", "fit", "series", "validate", "gui", "batch", "sweep"]
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The parser of every subcommand, or of subcommand ``only``: each module imports what its
+    command needs, and a command should not pay for the others' (about 0.3 s)."""
     parser = argparse.ArgumentParser(
         prog="lvstudio",
         description="Tagged tetrahedral left-ventricle meshes from whole-heart surface models.",
@@ -27,13 +29,16 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"lvstudio {__version__}")
     parser.add_argument("--debug", action="store_true", help="show tracebacks and debug logs")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name in SUBCOMMANDS:
+    for name in SUBCOMMANDS if only is None else [only]:
         importlib.import_module(f"lvstudio.cli.{name}").add_parser(sub)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else argv
+    # The command is the first word that is not an option (the top-level ones take no value).
+    command = next((a for a in argv if not a.startswith("-")), None)
+    parser = build_parser(command if command in SUBCOMMANDS else None)
     args = parser.parse_args(argv)
     logging.basicConfig(
         level=logging.DEBUG if args.debug else logging.WARNING,
