@@ -167,7 +167,7 @@ def _quality(points: np.ndarray, cells: np.ndarray, moved=None) -> np.ndarray:
     return mean_ratio(corners, np.arange(cells.size).reshape(-1, 4))
 
 
-def _link(cells: _Cells, ring: list[int], a: int, b: int) -> tuple[list[int], bool] | None:
+def _edge_link(cells: _Cells, ring: list[int], a: int, b: int) -> tuple[list[int], bool] | None:
     """The link of edge ``ab`` in order (``(a, b, c_i, c_{i+1})`` positive for every ``i``) and
     whether it is closed; None where the ring is not one cycle or one path."""
     succ = {}
@@ -233,6 +233,9 @@ def _best_triangulation(points: np.ndarray, a: int, b: int, link: list[int]):
 
 @dataclass
 class _Flip:
+    """One change: cells ``old`` become ``new`` of quality ``q``, raising their minimum by
+    ``gain``."""
+
     old: list[int]
     new: np.ndarray
     q: np.ndarray
@@ -266,10 +269,11 @@ def _new_edges_free(cells: _Cells, link: list[int], closed: bool, new: np.ndarra
 
 
 def _edge_removal(cells: _Cells, a: int, b: int) -> _Flip | None:
+    """The best removal of edge ``ab``, if it raises the worst of the cells round it."""
     ring = cells.around(a, b)
     if len(ring) > MAX_RING:
         return None
-    found = _link(cells, ring, a, b)
+    found = _edge_link(cells, ring, a, b)
     if found is None:
         return None
     link, closed = found
@@ -326,6 +330,8 @@ def _boundary_facets_after(cells, a, b, link, new) -> dict | None:
 
 
 def _face_removal(cells: _Cells, c: int, d: int) -> _Flip | None:
+    """The 2-3 flip of cell ``c``'s face opposite vertex ``d``, if it raises both cells'
+    worst."""
     t = cells.cell(c)
     p, q, r = (t[i] for i in _FACE_BEFORE[t.index(d)])
     other = [x for x in cells.around(p, q, r) if x != c]
@@ -342,7 +348,7 @@ def _face_removal(cells: _Cells, c: int, d: int) -> _Flip | None:
     return _Flip([c, other[0]], new, qn, float(qn.min()) - old_min, {}, [], "face")
 
 
-def _link_of(cells: _Cells, star: list[int], v: int) -> tuple[set, set, set]:
+def _vertex_link(cells: _Cells, star: list[int], v: int) -> tuple[set, set, set]:
     """The vertices, edges and triangles of the link of ``v``, whose cells are ``star``."""
     tris = {frozenset(cells.cell(c)) - {v} for c in star}
     edges = {frozenset(e) for t in tris for e in itertools.combinations(t, 2)}
@@ -359,8 +365,8 @@ def _contraction(cells: _Cells, u: int, v: int) -> _Flip | None:
         return None
     star_u, star_v = cells.around(u), cells.around(v)
     both = set(star_u) & set(star_v)
-    vu, eu, tu = _link_of(cells, star_u, u)
-    vv, ev, tv = _link_of(cells, star_v, v)
+    vu, eu, tu = _vertex_link(cells, star_u, u)
+    vv, ev, tv = _vertex_link(cells, star_v, v)
     ring = [frozenset(cells.cell(c)) - {u, v} for c in both]
     if (vu & vv) != set().union(*ring) or (eu & ev) != set(ring) or (tu & tv):
         return None
@@ -379,6 +385,8 @@ def _contraction(cells: _Cells, u: int, v: int) -> _Flip | None:
 
 
 def _best_flip(cells: _Cells, c: int) -> _Flip | None:
+    """Of every change round cell ``c`` (its edges, faces and contractions), the one that
+    raises the worst of the cells it replaces most."""
     t = cells.cell(c)
     found = [_edge_removal(cells, a, b) for a, b in itertools.combinations(t, 2)]
     found += [_face_removal(cells, c, d) for d in t]
