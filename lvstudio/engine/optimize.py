@@ -42,6 +42,9 @@ log = logging.getLogger(__name__)
 
 Projector = Callable[[np.ndarray], np.ndarray]
 
+#: Untangling stops after this many sweeps without fewer inverted cells.
+_UNTANGLE_PATIENCE = 10
+
 
 def project_points(project: Projector, points: np.ndarray, vertices: np.ndarray) -> np.ndarray:
     """``project(points)``; or ``project(points, vertices)`` for a projector whose attribute
@@ -390,6 +393,7 @@ def _optimise(mesh, free, iterations, project, untangling: bool, power=1.0) -> T
         near[tets[6.0 * signed_volumes(points, tets) <= cfg.vol_floor].ravel()] = True
         near[tets[near[tets].any(axis=1)].ravel()] = True
         active &= near
+    invalid, since = None, 0
     for it in range(iterations):
         normals = vertex_normals(points, facets) if cfg.slide.any() else None
         n_moved = 0
@@ -404,8 +408,16 @@ def _optimise(mesh, free, iterations, project, untangling: bool, power=1.0) -> T
             active &= free
             n_moved += int(moved.sum())
         log.debug("sweep %d moved %d vertices", it + 1, n_moved)
-        if untangling and not np.any(6.0 * signed_volumes(points, tets) <= cfg.vol_floor):
-            break
+        if untangling:
+            left = int(np.count_nonzero(6.0 * signed_volumes(points, tets) <= cfg.vol_floor))
+            if not left:
+                break
+            # Cells the free vertices cannot repair stay inverted while the energy spreads
+            # to ever more vertices (frame 7: 3 -> 2 cells in 50 sweeps, 2.6 s, moving up to
+            # 4,000 vertices); the caller frees more vertices then.
+            invalid, since = left, 0 if invalid is None or left < invalid else since + 1
+            if since >= _UNTANGLE_PATIENCE:
+                break
         if not active.any():
             break
     return mesh.with_points(points)
