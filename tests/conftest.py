@@ -86,6 +86,22 @@ def run_cli(argv: list[str]) -> CliRun:
     return CliRun(int(code), out.getvalue(), err.getvalue())
 
 
+def modules_after(code: str) -> set[str]:
+    """The modules a fresh interpreter has loaded once it has run ``code``."""
+    import subprocess
+    import sys
+
+    code += "\nimport sys; print(' '.join(sorted(sys.modules)))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    return set(out.stdout.split())
+
+
+@pytest.fixture(scope="session")
+def loaded_by():
+    """:func:`modules_after`: what a fresh interpreter imports to run some code."""
+    return modules_after
+
+
 def record_fit(target, **overrides) -> RecordedFit:
     """Fit ``target`` with the 3.8k-class template (plus ``overrides``), keeping the events and
     the boundary map. Inverted cells do not raise here: tests check them."""

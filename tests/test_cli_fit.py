@@ -6,8 +6,6 @@ from __future__ import annotations
 import hashlib
 import json
 import shutil
-import subprocess
-import sys
 from dataclasses import replace
 from pathlib import Path
 
@@ -272,17 +270,15 @@ def test_validate_ellipsoid_writes_its_outputs_and_prints_the_figures(ellipsoid_
     assert len([x for x in out.splitlines()[1:] if x.split()[0].isdigit()]) == n_steps
 
 
-def test_a_command_builds_only_its_own_parser():
+def test_a_command_builds_only_its_own_parser(loaded_by):
     # Every subcommand module imports what its command needs: ``fit`` must not pay for the
     # GVF validation's plots or the batch workers (1.5 s -> 0.3 s for ``fit --help``).
-    code = (
-        "import sys; from lvstudio.cli import build_parser; p = build_parser('fit'); "
-        "p.parse_args(['fit', 'x.off', '--faces', '0-9', '-o', 'y.vtu']); "
-        "print(sorted(m for m in ('lvstudio.cli.validate_gvf', 'lvstudio.workers.batch', "
-        "'matplotlib') if m in sys.modules))"
+    loaded = loaded_by(
+        "from lvstudio.cli import build_parser\n"
+        "build_parser('fit').parse_args(['fit', 'x.off', '--faces', '0-9', '-o', 'y.vtu'])"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert out.stdout.strip() == "[]"
+    assert "lvstudio.cli.fit" in loaded
+    assert not {"lvstudio.cli.validate_gvf", "lvstudio.workers.batch", "matplotlib"} & loaded
 
 
 def test_top_level_options_come_before_the_command(cli, ct_sample):
