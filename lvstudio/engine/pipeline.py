@@ -74,6 +74,11 @@ _WORST_POWER = 8.0
 #: ... for at most this many rounds, and stops when a round raises the minimum by less.
 _WORST_ROUNDS = 4
 _WORST_GAIN = 1e-3
+#: The snap's increments are halved at most this many times before a fold is taken as the
+#: boundary's own: each halving costs a solve, and the untangling mends such folds. On the
+#: 160-degree cap 4 halvings took 11 increments (snap 6.3-6.7 s, min quality 0.230), 2 took
+#: 3 (3.3-3.5 s, 0.242; the untangling 1.5 s longer).
+_SNAP_SUBDIVISIONS = 2
 #: Rounds of flipping the cells below this quality and optimising their vertices again.
 _FLIP_BELOW = 0.25
 _FLIP_ROUNDS = 2
@@ -617,6 +622,7 @@ def extend_snap(
         increments=params.snap.increments,
         p=params.flow.p,
         model=model,
+        max_subdivisions=_SNAP_SUBDIVISIONS,
         after_fold=after_fold,
     )
 
