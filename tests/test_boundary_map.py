@@ -199,9 +199,13 @@ def test_tags_alone_give_the_maps_regions_and_rims(phantom_fit):
     slide, project = sliding_by_tags(
         phantom_fit.target, res.mesh.points, res.facets, res.facet_tags
     )
-    np.testing.assert_array_equal(project.rim[bnd.vertices], bmap.rim)
-    np.testing.assert_array_equal(project.region[bnd.vertices], bmap.region)
-    inside = np.setdiff1d(np.arange(res.mesh.n_points), bnd.vertices)
+    # A contraction drops interior vertices and renumbers the rest in order, so the fit's
+    # boundary vertices are the template's, in the same order, at other indices.
+    b = np.unique(res.facets)
+    assert len(b) == len(bnd.vertices)
+    np.testing.assert_array_equal(project.rim[b], bmap.rim)
+    np.testing.assert_array_equal(project.region[b], bmap.region)
+    inside = np.setdiff1d(np.arange(res.mesh.n_points), b)
     assert not slide[inside].any()
     assert (project.region[inside] == -1).all()
 
