@@ -194,15 +194,16 @@ def _edge_link(cells: _Cells, ring: list[int], a: int, b: int) -> tuple[list[int
 
 def _best_triangulation(points: np.ndarray, a: int, b: int, link: list[int]):
     """The triangulation of the polygon ``link`` whose cells ``(a, p, q, r)``,
-    ``(b, q, p, r)`` have the largest minimum quality: ``(that minimum, (k, 4) cells)``."""
+    ``(b, q, p, r)`` have the largest minimum quality: ``(that minimum, (k, 4) cells, (k,)
+    their qualities)``."""
     m = len(link)
     trip = [(i, k, j) for i in range(m) for k in range(i + 1, m) for j in range(k + 1, m)]
     idx = np.array(trip)
     c = np.asarray(link)[idx]
     top = np.column_stack([np.full(len(c), a), c[:, 0], c[:, 1], c[:, 2]])
     bottom = np.column_stack([np.full(len(c), b), c[:, 1], c[:, 0], c[:, 2]])
-    qt = _quality(points, np.concatenate([top, bottom])).reshape(2, -1).min(axis=0)
-    q_of = {t: float(v) for t, v in zip(trip, qt, strict=True)}
+    q_tb = _quality(points, np.concatenate([top, bottom])).reshape(2, -1)
+    q_of = {t: float(v) for t, v in zip(trip, q_tb.min(axis=0), strict=True)}
     best: dict[tuple[int, int], tuple[float, int]] = {}
     for span in range(2, m):
         for i in range(m - span):
@@ -228,7 +229,8 @@ def _best_triangulation(points: np.ndarray, a: int, b: int, link: list[int]):
         tris.append((i, k, j))
         stack += [(i, k), (k, j)]
     sel = np.array([trip.index(t) for t in sorted(tris)])
-    return best[(0, m - 1)][0], np.concatenate([top[sel], bottom[sel]])
+    cells = np.concatenate([top[sel], bottom[sel]])
+    return best[(0, m - 1)][0], cells, q_tb[:, sel].ravel()
 
 
 @dataclass
@@ -281,9 +283,9 @@ def _edge_removal(cells: _Cells, a: int, b: int) -> _Flip | None:
     if closed and len(ring) < 3:
         return None
     if len(link) >= 3:
-        new_min, new = _best_triangulation(cells.points, a, b, link)
+        new_min, new, q = _best_triangulation(cells.points, a, b, link)
     else:
-        new_min, new = np.inf, np.zeros((0, 4), dtype=np.int64)
+        new_min, new, q = np.inf, np.zeros((0, 4), dtype=np.int64), np.zeros(0)
     if new_min <= old_min + TOL.flip_gain or not _new_edges_free(cells, link, closed, new):
         return None
     facets, gone = {}, []
@@ -292,7 +294,6 @@ def _edge_removal(cells: _Cells, a: int, b: int) -> _Flip | None:
         if facets is None:
             return None
         gone = [tuple(sorted((a, b, c))) for c in (link[0], link[-1])]
-    q = _quality(cells.points, new) if len(new) else np.zeros(0)
     kind = "edge" if closed else "boundary edge"
     return _Flip(ring, new, q, new_min - old_min, facets, gone, kind)
 

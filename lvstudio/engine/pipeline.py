@@ -411,7 +411,7 @@ def optimise(mesh: TetMesh, params: FitParams, slide=None, probe=None, flip=None
             break
         mesh, q = flipped, mean_ratio(flipped.points, flipped.tets)
         # A contraction leaves the vertex it merged away in no cell: it no longer moves.
-        free = free & np.isin(np.arange(mesh.n_points), mesh.tets)
+        free = free & mesh.used()
         mesh = _polish(mesh, q, free, interior, slide, keeping_cover, params.smooth.iterations)
     return mesh
 

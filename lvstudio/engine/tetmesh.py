@@ -46,11 +46,17 @@ class TetMesh:
         object.__setattr__(out, "_topology", self._topology)
         return out
 
-    def compacted(self) -> TetMesh:
-        """Without the vertices that no cell uses (the ones an edge contraction merged away),
-        the others renumbered in their order; ``self`` if every vertex is used."""
+    def used(self) -> np.ndarray:
+        """(n,) bool: the vertices that some cell uses (an edge contraction leaves the vertex
+        it merged away in none)."""
         used = np.zeros(self.n_points, dtype=bool)
         used[self.tets.ravel()] = True
+        return used
+
+    def compacted(self) -> TetMesh:
+        """Without the vertices that no cell uses, the others renumbered in their order;
+        ``self`` if every vertex is used."""
+        used = self.used()
         if used.all():
             return self
         index = np.cumsum(used) - 1
