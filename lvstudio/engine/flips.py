@@ -118,24 +118,42 @@ class _Cells:
         self.flips = 0
         self.changed = np.zeros(len(points), dtype=np.int64)
         self.tried: dict[int, int] = {}
-        self.tags = {
-            tuple(sorted(int(v) for v in f)): int(t) for f, t in zip(facets, tags, strict=True)
-        }
+        self.tags = dict(zip(_keys(facets), np.asarray(tags).tolist(), strict=True))
+        # Each vertex's living cells and link, as last computed: a poor cell's changes look
+        # at its four vertices' stars a dozen times over. Dropped when the vertex's cells change.
+        self._stars: dict[int, np.ndarray] = {}
+        self._links: dict[int, tuple[set, set, set]] = {}
 
     def cell(self, c: int) -> tuple[int, ...]:
-        return tuple(int(v) for v in self.tets[c])
+        return tuple(self.tets[c].tolist())
+
+    def star(self, v: int) -> np.ndarray:
+        """The living cells round vertex ``v``, ascending."""
+        if v not in self._stars:
+            cand = self.order[self.ptr[v] : self.ptr[v + 1]]
+            if v in self.gained:
+                cand = np.concatenate([cand, self.gained[v]])
+            self._stars[v] = np.sort(cand[self.alive[cand]])
+        return self._stars[v]
 
     def around(self, *vertices: int) -> list[int]:
-        """The living cells that have every one of ``vertices``."""
-        v0 = vertices[0]
-        cand = self.order[self.ptr[v0] : self.ptr[v0 + 1]]
-        if v0 in self.gained:
-            cand = np.concatenate([cand, self.gained[v0]])
-        rows = self.tets[cand]
-        keep = self.alive[cand]
-        for v in vertices[1:]:
-            keep &= (rows == v).any(axis=1)
-        return sorted(int(c) for c in cand[keep])
+        """The living cells that have every one of ``vertices``, ascending."""
+        cand = self.star(vertices[0])
+        if len(vertices) > 1:
+            rows = self.tets[cand]
+            keep = np.ones(len(cand), dtype=bool)
+            for v in vertices[1:]:
+                keep &= (rows == v).any(axis=1)
+            cand = cand[keep]
+        return cand.tolist()
+
+    def link(self, v: int) -> tuple[set, set, set]:
+        """The vertices, edges and triangles of the link of vertex ``v``."""
+        if v not in self._links:
+            tris = {frozenset(self.cell(c)) - {v} for c in self.star(v).tolist()}
+            edges = {frozenset(e) for t in tris for e in itertools.combinations(t, 2)}
+            self._links[v] = set().union(*tris), edges, tris
+        return self._links[v]
 
     def untried(self, c: int) -> bool:
         """Whether cell ``c`` has not been tried since its neighbourhood last changed."""
@@ -145,6 +163,9 @@ class _Cells:
         """Cells ``new (k, 4)`` of quality ``q (k,)`` in place of the cells ``old``."""
         self.flips += 1
         self.changed[self.tets[old].ravel()] = self.flips
+        for v in set(self.tets[old].ravel().tolist()) | set(new.ravel().tolist()):
+            self._stars.pop(v, None)
+            self._links.pop(v, None)
         self.alive[old] = False
         first = len(self.tets)
         self.tets = np.concatenate([self.tets, new])
@@ -156,6 +177,11 @@ class _Cells:
 
     def living(self) -> np.ndarray:
         return self.tets[self.alive]
+
+
+def _keys(facets: np.ndarray) -> list[tuple[int, ...]]:
+    """The facets ``(b, 3)`` as sorted vertex tuples, the keys of the tags."""
+    return list(map(tuple, np.sort(facets, axis=1).tolist()))
 
 
 def _quality(points: np.ndarray, cells: np.ndarray, moved=None) -> np.ndarray:
@@ -349,13 +375,6 @@ def _face_removal(cells: _Cells, c: int, d: int) -> _Flip | None:
     return _Flip([c, other[0]], new, qn, float(qn.min()) - old_min, {}, [], "face")
 
 
-def _vertex_link(cells: _Cells, star: list[int], v: int) -> tuple[set, set, set]:
-    """The vertices, edges and triangles of the link of ``v``, whose cells are ``star``."""
-    tris = {frozenset(cells.cell(c)) - {v} for c in star}
-    edges = {frozenset(e) for t in tris for e in itertools.combinations(t, 2)}
-    return set().union(*tris), edges, tris
-
-
 def _contraction(cells: _Cells, u: int, v: int) -> _Flip | None:
     """Interior vertex ``v`` merged into ``u``: at ``u``, or half way if ``u`` is interior too.
 
@@ -366,8 +385,8 @@ def _contraction(cells: _Cells, u: int, v: int) -> _Flip | None:
         return None
     star_u, star_v = cells.around(u), cells.around(v)
     both = set(star_u) & set(star_v)
-    vu, eu, tu = _vertex_link(cells, star_u, u)
-    vv, ev, tv = _vertex_link(cells, star_v, v)
+    vu, eu, tu = cells.link(u)
+    vv, ev, tv = cells.link(v)
     ring = [frozenset(cells.cell(c)) - {u, v} for c in both]
     if (vu & vv) != set().union(*ring) or (eu & ev) != set(ring) or (tu & tv):
         return None
@@ -434,7 +453,7 @@ def flip_poor_cells(
             break
     out = TetMesh(cells.points, cells.living()) if sum(counts.values()) else mesh
     facets = out.boundary_facets()
-    tags = np.array([cells.tags[tuple(sorted(f))] for f in facets.tolist()], dtype=np.int32)
+    tags = np.array([cells.tags[k] for k in _keys(facets)], dtype=np.int32)
     q = cells.q[cells.alive].min()
     info = FlipInfo(
         counts["edge"] + counts["boundary edge"],
