@@ -13,8 +13,11 @@ serve any unit. Arrays follow one layout: ``points (n, 3) float64``, ``tets (m, 
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
+import importlib
 import os
+import threading
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -51,6 +54,25 @@ def file_sha256(path: str | os.PathLike) -> str:
         for chunk in iter(lambda: fh.read(1 << 20), b""):
             h.update(chunk)
     return h.hexdigest()
+
+
+def _import_in_background(*modules: str) -> threading.Thread:
+    """Start importing ``modules`` on a thread of their own and return it.
+
+    The fit's array work releases the GIL for most of its time, so on a second core the
+    import of what is only needed once the fit is done (matplotlib, for the plot: 0.3 s)
+    runs during the fit instead of after it. An import that fails here is left for the
+    caller's own import of the module to report.
+    """
+
+    def run():
+        for name in modules:
+            with contextlib.suppress(Exception):
+                importlib.import_module(name)
+
+    thread = threading.Thread(target=run, name="lvstudio-imports")
+    thread.start()
+    return thread
 
 
 def load_target(
@@ -147,7 +169,6 @@ def write_fit(
     Every file is written atomically; ``inputs`` are never overwritten. Returns the paths
     written.
     """
-    from .engine.plots import plot_history
     from .engine.writers import write_report, write_volume_mesh
 
     where = output_paths(check_output(path, inputs))
@@ -173,6 +194,8 @@ def write_fit(
     report["outputs"] = [str(p) for p in written]
     written.append(write_report(where["report"], report, forbid=forbid))
     if plot and result.history:
+        from .engine.plots import plot_history
+
         cols = {k: [row[k] for row in result.history] for k in result.history[0]}
         written.append(
             plot_history(
@@ -204,6 +227,7 @@ def fit_file(
     so that a later run can tell whether this output is up to date (``--resume``).
     """
     check_output(output_path, (input_path,))
+    _import_in_background(f"{__package__}.engine.writers", f"{__package__}.engine.plots")
     params = params or FitParams()
     result = fit(
         load_target(input_path, faces=faces, labels=labels, one_based=one_based),

@@ -165,3 +165,31 @@ def test_package_exposes_the_api_lazily():
     assert lvstudio.fit_series is fit_series
     with pytest.raises(AttributeError, match="'nothing'"):
         lvstudio.nothing  # noqa: B018
+
+
+def test_fit_file_imports_the_plotting_while_it_fits(ct_sample, tmp_path):
+    # In a fresh interpreter, a stand-in for the fit waits for the plotting module (and so
+    # matplotlib) to arrive: fit_file must have started importing it before the fit ends.
+    import subprocess
+    import sys
+
+    code = f"""
+import sys, time
+from lvstudio import api
+
+def fit(*args, **kwargs):
+    for _ in range(200):
+        if "lvstudio.engine.plots" in sys.modules and "matplotlib.figure" in sys.modules:
+            print("imported during the fit")
+            break
+        time.sleep(0.05)
+    raise SystemExit(0)
+
+assert "lvstudio.engine.plots" not in sys.modules
+api.fit = fit
+api.fit_file({str(ct_sample.path)!r}, {str(tmp_path / "lv.vtu")!r}, faces={ct_sample.faces!r})
+"""
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.strip() == "imported during the fit"
+    assert not (tmp_path / "lv.vtu").exists()
