@@ -9,7 +9,9 @@ phantom's end-diastolic and end-systolic frames (``heart_t00.off``, ``heart_t12.
 with ``--all-frames``) and the hard variants (``assets/phantom/hard_*.off``); the LV face range
 of a phantom file is read from its header comment (the line naming the "LV endocardium").
 
-Per target, two whole processes are timed from start to exit (best of ``--repeat``):
+Per target, two whole processes are timed from start to exit, best of ``--repeat`` each; after
+LV Studio's first run and TetGen's tuning, the two tools' runs alternate, so that both sample
+the same stretches of a machine whose speed drifts:
 
 - LV Studio: ``python -m lvstudio fit FILE --faces R -o OUT.vtu -q --allow-invalid`` with
   default parameters (the 27.6k-class template is chosen from the target's shape);
@@ -135,15 +137,11 @@ def measure(mesh: TetMesh, seconds: float, setting: str, target, dist) -> dict:
     }
 
 
-def lvstudio_row(case: Case, work: Path, env, repeat: int, target, dist) -> dict:
-    """``lvstudio fit`` as a timed process; its mesh measured afterwards."""
-    out = work / f"lvstudio-{case.path.stem}.vtu"
-    cmd = [sys.executable, "-m", "lvstudio", "fit", str(case.path), "--faces", case.faces]
-    cmd += ["-o", str(out), "-q", "--allow-invalid"]
-    run = peers.best_of(repeat, cmd, env)
+def lvstudio_row(out: Path, seconds: float, target, dist) -> dict:
+    """The figures of the mesh ``lvstudio fit`` wrote to ``out`` in ``seconds``."""
     report = json.loads(out.with_suffix(".json").read_text(encoding="utf-8"))
     template = resolve_template(report["parameters"]["template"], target.moments)
-    row = measure(peers.read_tets(out), run.seconds, f"template {template}", target, dist)
+    row = measure(peers.read_tets(out), seconds, f"template {template}", target, dist)
     row["report_fit_max_rel"] = report["fit"]["max_rel"]
     row["stages_s"] = report["stages_s"]
     return row
@@ -166,10 +164,23 @@ def prepared(path: Path, faces: str, work: Path) -> tuple[Target, SurfaceDistanc
 
 
 def case_rows(case: Case, work: Path, env, args) -> dict:
-    """LV Studio and TetGen on one target, and LV Studio's floors."""
+    """LV Studio and TetGen on one target, and LV Studio's floors: one ``lvstudio fit``, TetGen
+    tuned to its vertex count, then the two tools' further runs in turn."""
     target, dist, surface = prepared(case.path, case.faces, work)
-    lv = lvstudio_row(case, work, env, args.repeat, target, dist)
-    tg = tetgen_row(surface, lv["n_points"], work, env, args, target, dist)
+    out = work / f"lvstudio-{case.path.stem}.vtu"
+    lv_cmd = [sys.executable, "-m", "lvstudio", "fit", str(case.path), "--faces", case.faces]
+    lv_cmd += ["-o", str(out), "-q", "--allow-invalid"]
+    lv_first = peers.run_timed(lv_cmd, env)
+    tg_out = work / f"tetgen-{surface.stem}.vtu"
+    n_lv, n_surface = peers.read_tets(out).n_points, target.surface.n_points
+    tg_cmd, tg_first, switches = peers.tetgen_tuning(
+        surface, n_surface, target.volume, n_lv, tg_out, env, args
+    )
+    lv_run, tg_run = peers.best_of_interleaved(
+        args.repeat, [lv_cmd, tg_cmd], env, [lv_first, tg_first]
+    )
+    lv = lvstudio_row(out, lv_run.seconds, target, dist)
+    tg = measure(peers.read_tets(tg_out), tg_run.seconds, f"-{switches}", target, dist)
     return {"LV Studio": lv, "TetGen": tg, "floors": floors(FLOORS, lv, tg)}
 
 

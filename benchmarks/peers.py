@@ -168,6 +168,18 @@ def best_of(repeat: int, cmd: list[str], env: dict[str, str], first: Run | None 
     return min(runs, key=lambda r: r.seconds)
 
 
+def best_of_interleaved(repeat: int, cmds: list[list[str]], env: dict[str, str], firsts: list[Run]):
+    """The fastest of ``repeat`` runs of each of ``cmds`` (``firsts[i]`` counts as one of
+    ``cmds[i]``'s), run in turn, one of each per round: so every tool's runs sample the same
+    stretches of a machine whose speed drifts by tens of percent within minutes."""
+    runs = [[first] for first in firsts]
+    while any(len(r) < repeat for r in runs):
+        for cmd, r in zip(cmds, runs, strict=True):
+            if len(r) < repeat:
+                r.append(run_timed(cmd, env))
+    return [min(r, key=lambda run: run.seconds) for r in runs]
+
+
 def peer_cmd(*args: str) -> list[str]:
     """The command line of a peer process."""
     return [sys.executable, str(HERE), *map(str, args)]
@@ -321,9 +333,11 @@ def add_common_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--keep", type=Path, help="keep every mesh in this folder")
 
 
-def tetgen_tuned(surface: Path, n_surface: int, volume: float, target_n: int, out: Path, env, args):
+def tetgen_tuning(
+    surface: Path, n_surface: int, volume: float, target_n: int, out: Path, env, args
+):
     """TetGen on ``surface`` (``n_surface`` vertices enclosing ``volume``) with the volume bound
-    tuned to ``target_n`` vertices, best of ``args.repeat``: ``(run, switches)``."""
+    tuned to ``target_n`` vertices: ``(command line, its accepted run, switches)``."""
 
     def switches(a: float) -> str:
         return f"{args.tetgen_quality}Qa{a:.4g}"
@@ -334,7 +348,13 @@ def tetgen_tuned(surface: Path, n_surface: int, volume: float, target_n: int, ou
     # About one vertex per bound's volume inside; the surface's vertices are there already.
     interior = max(target_n - n_surface, target_n // 10)
     a, first, _ = tune(cmd, volume / interior, target_n, -0.8, env, args.tol)
-    return best_of(args.repeat, cmd(a), env, first), switches(a)
+    return cmd(a), first, switches(a)
+
+
+def tetgen_tuned(surface: Path, n_surface: int, volume: float, target_n: int, out: Path, env, args):
+    """:func:`tetgen_tuning`, then the best of ``args.repeat`` runs: ``(run, switches)``."""
+    cmd, first, switches = tetgen_tuning(surface, n_surface, volume, target_n, out, env, args)
+    return best_of(args.repeat, cmd, env, first), switches
 
 
 def emit(lines: list[str], results: dict, json_path: Path | None) -> None:
