@@ -56,8 +56,8 @@ def file_sha256(path: str | os.PathLike) -> str:
     return h.hexdigest()
 
 
-def _import_in_background(*modules: str) -> threading.Thread:
-    """Start importing ``modules`` on a thread of their own and return it.
+def _import_in_background(*modules: str) -> None:
+    """Start importing ``modules`` on a thread of their own.
 
     The fit's array work releases the GIL for most of its time, so on a second core the
     import of what is only needed once the fit is done (matplotlib, for the plot: 0.3 s)
@@ -70,9 +70,7 @@ def _import_in_background(*modules: str) -> threading.Thread:
             with contextlib.suppress(Exception):
                 importlib.import_module(name)
 
-    thread = threading.Thread(target=run, name="lvstudio-imports")
-    thread.start()
-    return thread
+    threading.Thread(target=run, name="lvstudio-imports").start()
 
 
 def load_target(
