@@ -224,8 +224,8 @@ def fit_file(
     The report records the input's SHA-256, the selection, every parameter and the version,
     so that a later run can tell whether this output is up to date (``--resume``).
     """
-    check_output(output_path, (input_path,))
-    _import_in_background(f"{__package__}.engine.writers", f"{__package__}.engine.plots")
+    check_output(output_path, (input_path,))  # imports the writers
+    _import_in_background(f"{__package__}.engine.plots")
     params = params or FitParams()
     result = fit(
         load_target(input_path, faces=faces, labels=labels, one_based=one_based),
