@@ -162,8 +162,10 @@ class _Cells:
     def replace(self, old: list[int], new: np.ndarray, q: np.ndarray) -> None:
         """Cells ``new (k, 4)`` of quality ``q (k,)`` in place of the cells ``old``."""
         self.flips += 1
-        self.changed[self.tets[old].ravel()] = self.flips
-        for v in set(self.tets[old].ravel().tolist()) | set(new.ravel().tolist()):
+        # Every vertex of the new cells is one of the old cells' vertices.
+        touched = self.tets[old].ravel()
+        self.changed[touched] = self.flips
+        for v in set(touched.tolist()):
             self._stars.pop(v, None)
             self._links.pop(v, None)
         self.alive[old] = False
