@@ -162,21 +162,20 @@ def run_timed(cmd: list[str], env: dict[str, str], ok=(0,)) -> Run:
 
 def best_of(repeat: int, cmd: list[str], env: dict[str, str], first: Run | None = None, ok=(0,)):
     """The fastest of ``repeat`` runs of ``cmd`` (``first``, if given, counts as one)."""
-    runs = [first] if first is not None else []
-    while len(runs) < repeat:
-        runs.append(run_timed(cmd, env, ok))
-    return min(runs, key=lambda r: r.seconds)
+    return best_of_interleaved(repeat, [cmd], env, [first], ok)[0]
 
 
-def best_of_interleaved(repeat: int, cmds: list[list[str]], env: dict[str, str], firsts: list[Run]):
-    """The fastest of ``repeat`` runs of each of ``cmds`` (``firsts[i]`` counts as one of
-    ``cmds[i]``'s), run in turn, one of each per round: so every tool's runs sample the same
-    stretches of a machine whose speed drifts by tens of percent within minutes."""
-    runs = [[first] for first in firsts]
+def best_of_interleaved(
+    repeat: int, cmds: list[list[str]], env: dict[str, str], firsts: list[Run | None], ok=(0,)
+):
+    """The fastest of ``repeat`` runs of each of ``cmds`` (``firsts[i]``, if given, counts as
+    one of ``cmds[i]``'s), run in turn, one of each per round: so every tool's runs sample the
+    same stretches of a machine whose speed drifts by tens of percent within minutes."""
+    runs = [[] if first is None else [first] for first in firsts]
     while any(len(r) < repeat for r in runs):
         for cmd, r in zip(cmds, runs, strict=True):
             if len(r) < repeat:
-                r.append(run_timed(cmd, env))
+                r.append(run_timed(cmd, env, ok))
     return [min(r, key=lambda run: run.seconds) for r in runs]
 
 
