@@ -8,6 +8,7 @@ import pytest
 
 from lvstudio.engine.grid import BoxGrid
 from lvstudio.engine.optimize import (
+    _UNTANGLE_RINGS,
     Leashed,
     _colouring,
     relax_on_surface,
@@ -147,6 +148,26 @@ def test_untangle_with_the_boundary_sliding(ball):
     assert np.all(out.quality() > 0)
     b = ball.boundary_vertices()
     np.testing.assert_allclose(np.linalg.norm(out.points[b], axis=1), 1.0, rtol=1e-14)
+
+
+def test_untangling_stays_near_the_cells_it_cannot_mend():
+    # A cell whose vertices may not move stays inverted. The untangling energy smooths too:
+    # unbounded, on this rough ball it moved 20,566 of its 21,053 interior vertices.
+    mesh = load_template("ball-27.6k")
+    tangled = jittered(jittered(mesh, 0.005, seed=0), 0.1, seed=1, count=1)
+    bad = tangled.quality() <= 0
+    assert bad.any()
+    free = interior(mesh)
+    free[tangled.tets[bad].ravel()] = False
+    out = untangle(tangled, free)
+    assert (out.quality() <= 0).sum() == bad.sum()
+    near = np.zeros(mesh.n_points, dtype=bool)
+    near[tangled.tets[bad].ravel()] = True
+    for _ in range(_UNTANGLE_RINGS - 1):
+        near[tangled.tets[near[tangled.tets].any(axis=1)].ravel()] = True
+    moved = np.any(out.points != tangled.points, axis=1)
+    assert moved.any()
+    assert not (moved & ~near).any()
 
 
 def test_untangle_leaves_a_valid_mesh_alone(ball):

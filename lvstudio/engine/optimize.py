@@ -44,6 +44,10 @@ Projector = Callable[[np.ndarray], np.ndarray]
 
 #: Untangling stops after this many sweeps without fewer inverted cells.
 _UNTANGLE_PATIENCE = 10
+#: Untangling moves only the vertices within this many rings of cells round the cells still
+#: inverted: its energy smooths too, and unbounded it spread from one cell that the free
+#: vertices could not mend to 7,000 vertices in 11 sweeps (frame 18: 0.8 s in vain).
+_UNTANGLE_RINGS = 5
 
 
 def project_points(project: Projector, points: np.ndarray, vertices: np.ndarray) -> np.ndarray:
@@ -387,12 +391,11 @@ def _optimise(mesh, free, iterations, project, untangling: bool, power=1.0) -> T
     stars = _stars_cached(tets, free)
     # Only vertices whose cells changed since their last visit are worth another try; the
     # untangling starts from the vertices of the inverted cells and their neighbours.
-    active = free.copy()
+    active, reach = free.copy(), free
     if untangling:
-        near = np.zeros(mesh.n_points, dtype=bool)
-        near[tets[6.0 * signed_volumes(points, tets) <= cfg.vol_floor].ravel()] = True
-        near[tets[near[tets].any(axis=1)].ravel()] = True
-        active &= near
+        inverted = 6.0 * signed_volumes(points, tets) <= cfg.vol_floor
+        active &= _rings(tets, inverted, 2, len(free))
+        reach = free & _rings(tets, inverted, _UNTANGLE_RINGS, len(free))
     invalid, since = None, 0
     for it in range(iterations):
         normals = vertex_normals(points, facets) if cfg.slide.any() else None
@@ -405,13 +408,16 @@ def _optimise(mesh, free, iterations, project, untangling: bool, power=1.0) -> T
             moved = _sweep(points, sub, normals, cfg)
             active[sub.others[moved[sub.owner]].ravel()] = True
             active[sub.vertices[moved]] = True
-            active &= free
+            active &= reach
             n_moved += int(moved.sum())
         log.debug("sweep %d moved %d vertices", it + 1, n_moved)
         if untangling:
-            left = int(np.count_nonzero(6.0 * signed_volumes(points, tets) <= cfg.vol_floor))
+            inverted = 6.0 * signed_volumes(points, tets) <= cfg.vol_floor
+            left = int(np.count_nonzero(inverted))
             if not left:
                 break
+            reach = free & _rings(tets, inverted, _UNTANGLE_RINGS, len(free))
+            active &= reach
             # Cells the free vertices cannot repair stay inverted while the energy spreads
             # to ever more vertices (frame 7: 3 -> 2 cells in 50 sweeps, 2.6 s, moving up to
             # 4,000 vertices); the caller frees more vertices then.
@@ -421,6 +427,16 @@ def _optimise(mesh, free, iterations, project, untangling: bool, power=1.0) -> T
         if not active.any():
             break
     return mesh.with_points(points)
+
+
+def _rings(tets: np.ndarray, cells: np.ndarray, k: int, n: int) -> np.ndarray:
+    """(n,) bool: the vertices of the cells where ``cells (m,)`` holds, and of every cell
+    that shares a vertex with them, ``k - 1`` times over."""
+    near = np.zeros(n, dtype=bool)
+    near[tets[cells].ravel()] = True
+    for _ in range(k - 1):
+        near[tets[near[tets].any(axis=1)].ravel()] = True
+    return near
 
 
 def _free_mask(mesh: TetMesh, free) -> np.ndarray:

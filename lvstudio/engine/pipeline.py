@@ -57,7 +57,7 @@ from .placement import apply_map, mesh_moments, placing_map
 from .sphere_map import untangle_on_sphere
 from .surface_fit import fit_boundary
 from .target import Target
-from .tetmesh import TetMesh, dihedral_angles, mean_ratio
+from .tetmesh import TetMesh, all_valid, dihedral_angles, mean_ratio
 
 log = logging.getLogger(__name__)
 
@@ -381,7 +381,8 @@ def optimise(mesh: TetMesh, params: FitParams, slide=None, probe=None, flip=None
             return project
         return KeepsCover(project, mesh.points, mesh.boundary_facets(), probe, _COVER_SLACK * h)
 
-    for widen in range(1 + (_WIDEN_ROUNDS if slide is not None else 0)):
+    last_widen = _WIDEN_ROUNDS if slide is not None else 0
+    for widen in range(1 + last_widen):
         bad = q <= 0
         if widen:
             if not bad.any():
@@ -397,6 +398,10 @@ def optimise(mesh: TetMesh, params: FitParams, slide=None, probe=None, flip=None
             free |= ring
         if bad.any():
             mesh = untangle(mesh, free, project=project)
+            if widen < last_widen and not all_valid(mesh.points, mesh.tets):
+                # Smoothing takes valid cells; the next round frees more vertices first.
+                q = mean_ratio(mesh.points, mesh.tets)
+                continue
         if params.smooth.iterations:
             mesh = smooth_quality(
                 mesh, free, params.smooth.iterations, project=keeping_cover(project, mesh)
