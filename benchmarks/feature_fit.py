@@ -73,6 +73,8 @@ FLOORS = {
     "dih>TetGen": lambda r, t: r["min_dihedral_deg"] > t["min_dihedral_deg"],
     "t<=3xTetGen": lambda r, t: r["seconds"] <= 3 * t["seconds"],
 }
+#: The warm-started row's name.
+WARM = "t01 warm-started"
 #: The warm-started frame's floors: issue 8's quality and fit floors, time within 1x TetGen's.
 WARM_FLOORS = {k: f for k, f in FLOORS.items() if k != "t<=3xTetGen"} | {
     "t<=1xTetGen": lambda r, t: r["seconds"] <= t["seconds"],
@@ -263,19 +265,24 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--only", metavar="TEXT", help="only the cases whose name contains TEXT")
     p.add_argument("--no-warm", action="store_true", help="skip the warm-started series row")
     args = p.parse_args(argv)
+    chosen = [c for c in cases(args.all_frames) if args.only is None or args.only in c.name]
+    warm = not args.no_warm and (args.only is None or args.only in WARM)
+    if not chosen and not warm:
+        names = ", ".join([c.name for c in cases(args.all_frames)] + [WARM])
+        p.error(f"--only {args.only!r} matches none of the cases: {names}")
     start_load = peers.load_average()
     env = peers.process_env(args.threads)
     peers.warm_imports(env)
     with tempfile.TemporaryDirectory(prefix="lvstudio-bench-") as tmp:
         work = args.keep or Path(tmp)
         work.mkdir(parents=True, exist_ok=True)
-        chosen = [c for c in cases(args.all_frames) if args.only is None or args.only in c.name]
         jobs = [(c.name, lambda c=c: case_rows(c, work, env, args)) for c in chosen]
-        if not args.no_warm and (args.only is None or args.only in "t01 warm-started"):
-            jobs.append(("t01 warm-started", lambda: warm_rows(work, env, args)))
+        if warm:
+            jobs.append((WARM, lambda: warm_rows(work, env, args)))
         results, failed = run_jobs(jobs)
     title = f"LV Studio fit vs TetGen on the capped target; whole processes, best of {args.repeat}"
-    lines = [title, peers.run_header(args.threads, start_load), "", format_tables(results)]
+    tables = format_tables(results) if results else "No case was measured."
+    lines = [title, peers.run_header(args.threads, start_load), "", tables]
     lines += [f"FAILED {name}: {err}" for name, err in failed.items()]
     peers.emit(lines, results | {"failed": failed}, args.json)
     return 0
