@@ -16,7 +16,7 @@ from lvstudio.engine.optimize import (
     untangle,
 )
 from lvstudio.engine.templates import load_template
-from lvstudio.engine.tetmesh import TetMesh
+from lvstudio.engine.tetmesh import TetMesh, cell_rings
 
 
 def onto_sphere(p: np.ndarray) -> np.ndarray:
@@ -161,10 +161,7 @@ def test_untangling_stays_near_the_cells_it_cannot_mend():
     free[tangled.tets[bad].ravel()] = False
     out = untangle(tangled, free)
     assert (out.quality() <= 0).sum() == bad.sum()
-    near = np.zeros(mesh.n_points, dtype=bool)
-    near[tangled.tets[bad].ravel()] = True
-    for _ in range(_UNTANGLE_RINGS - 1):
-        near[tangled.tets[near[tangled.tets].any(axis=1)].ravel()] = True
+    near = cell_rings(tangled.tets, bad, _UNTANGLE_RINGS, mesh.n_points)
     moved = np.any(out.points != tangled.points, axis=1)
     assert moved.any()
     assert not (moved & ~near).any()

@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import scipy.sparse as sp
 from hypothesis import given
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
+from scipy.sparse import csgraph
 
 from lvstudio.engine.grid import BoxGrid
 from lvstudio.engine.tetmesh import (
@@ -14,8 +16,10 @@ from lvstudio.engine.tetmesh import (
     all_valid,
     boundary_facets,
     cell_diameters,
+    cell_rings,
     dihedral_angles,
     mean_ratio,
+    unique_edges,
     unique_rows,
 )
 
@@ -224,6 +228,24 @@ def test_mesh_rejects_bad_indices():
 
 def linear(x: np.ndarray) -> np.ndarray:
     return x @ np.array([1.5, -2.0, 0.25]) + 0.7
+
+
+@pytest.mark.parametrize("rings", [1, 2, 4])
+def test_cell_rings_are_the_vertices_within_rings_minus_one_edges(rings):
+    # Every two vertices of a cell share an edge, so growing by the cells that share a vertex
+    # is one breadth-first step on the edge graph.
+    mesh = BoxGrid(np.zeros(3), 1.0, (6, 5, 4)).mesh
+    cells = np.zeros(mesh.n_tets, dtype=bool)
+    cells[[7, 100]] = True
+    edges = unique_edges(mesh.tets)
+    graph = sp.coo_matrix((np.ones(len(edges)), edges.T), shape=(mesh.n_points,) * 2)
+    hops = csgraph.shortest_path(
+        graph, directed=False, unweighted=True, indices=mesh.tets[cells].ravel()
+    )
+    expected = hops.min(axis=0) <= rings - 1
+    got = cell_rings(mesh.tets, cells, rings, mesh.n_points)
+    np.testing.assert_array_equal(got, expected)
+    assert 8 <= got.sum() < mesh.n_points
 
 
 def test_grid_locate_returns_the_containing_cell():

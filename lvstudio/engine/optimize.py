@@ -35,7 +35,7 @@ import scipy.sparse as sp
 
 from .sphere_map import unit
 from .surface import face_cross, vertex_normals
-from .tetmesh import TetMesh, signed_volumes, unique_edges, unique_rows
+from .tetmesh import TetMesh, cell_rings, signed_volumes, unique_edges, unique_rows
 from .tolerances import TOL
 
 log = logging.getLogger(__name__)
@@ -394,8 +394,8 @@ def _optimise(mesh, free, iterations, project, untangling: bool, power=1.0) -> T
     active, reach = free.copy(), free
     if untangling:
         inverted = 6.0 * signed_volumes(points, tets) <= cfg.vol_floor
-        active &= _rings(tets, inverted, 2, len(free))
-        reach = free & _rings(tets, inverted, _UNTANGLE_RINGS, len(free))
+        active &= cell_rings(tets, inverted, 2, len(free))
+        reach = free & cell_rings(tets, inverted, _UNTANGLE_RINGS, len(free))
     invalid, since = None, 0
     for it in range(iterations):
         normals = vertex_normals(points, facets) if cfg.slide.any() else None
@@ -416,7 +416,7 @@ def _optimise(mesh, free, iterations, project, untangling: bool, power=1.0) -> T
             left = int(np.count_nonzero(inverted))
             if not left:
                 break
-            reach = free & _rings(tets, inverted, _UNTANGLE_RINGS, len(free))
+            reach = free & cell_rings(tets, inverted, _UNTANGLE_RINGS, len(free))
             active &= reach
             # Cells the free vertices cannot repair stay inverted while the energy spreads
             # to ever more vertices (frame 7: 3 -> 2 cells in 50 sweeps, 2.6 s, moving up to
@@ -427,16 +427,6 @@ def _optimise(mesh, free, iterations, project, untangling: bool, power=1.0) -> T
         if not active.any():
             break
     return mesh.with_points(points)
-
-
-def _rings(tets: np.ndarray, cells: np.ndarray, k: int, n: int) -> np.ndarray:
-    """(n,) bool: the vertices of the cells where ``cells (m,)`` holds, and of every cell
-    that shares a vertex with them, ``k - 1`` times over."""
-    near = np.zeros(n, dtype=bool)
-    near[tets[cells].ravel()] = True
-    for _ in range(k - 1):
-        near[tets[near[tets].any(axis=1)].ravel()] = True
-    return near
 
 
 def _free_mask(mesh: TetMesh, free) -> np.ndarray:

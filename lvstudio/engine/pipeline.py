@@ -57,7 +57,7 @@ from .placement import apply_map, mesh_moments, placing_map
 from .sphere_map import untangle_on_sphere
 from .surface_fit import fit_boundary
 from .target import Target
-from .tetmesh import TetMesh, all_valid, dihedral_angles, mean_ratio
+from .tetmesh import TetMesh, all_valid, cell_rings, dihedral_angles, mean_ratio
 
 log = logging.getLogger(__name__)
 
@@ -391,11 +391,7 @@ def optimise(mesh: TetMesh, params: FitParams, slide=None, probe=None, flip=None
             # or ones that keep the target covered) stays folded: as a last resort every
             # boundary vertex of its two-ring neighbourhood slides on the target, pinned
             # ones and rim vertices (along their rim) included.
-            ring = np.zeros(mesh.n_points, dtype=bool)
-            ring[mesh.tets[bad].ravel()] = True
-            for _ in range(2):
-                ring[mesh.tets[ring[mesh.tets].any(axis=1)].ravel()] = True
-            free |= ring
+            free |= cell_rings(mesh.tets, bad, 3, mesh.n_points)
         if bad.any():
             mesh = untangle(mesh, free, project=project)
             if widen < last_widen and not all_valid(mesh.points, mesh.tets):

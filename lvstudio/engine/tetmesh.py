@@ -250,6 +250,17 @@ def single_faces(faces: np.ndarray) -> np.ndarray:
     return np.flatnonzero(counts[inverse.ravel()] == 1)
 
 
+def cell_rings(tets: np.ndarray, cells: np.ndarray, rings: int, n_points: int) -> np.ndarray:
+    """(n_points,) bool: the vertices of the cells where ``cells (m,)`` holds (ring 1), and of
+    every cell that shares a vertex with ring ``k``'s (ring ``k + 1``), up to ring ``rings``;
+    so every vertex within ``rings - 1`` edges of those cells' vertices."""
+    near = np.zeros(n_points, dtype=bool)
+    near[tets[cells].ravel()] = True
+    for _ in range(rings - 1):
+        near[tets[near[tets].any(axis=1)].ravel()] = True
+    return near
+
+
 def unique_edges(tets: np.ndarray) -> np.ndarray:
     """(e, 2) int64: the sorted unique edges of ``tets (m, 4)``."""
     e = tets[:, _EDGES].reshape(-1, 2)
