@@ -29,8 +29,9 @@ floors of issue 8 are checked for every LV Studio row (the boundary floor on the
 ``fit.max_rel``, as the issue states it).
 
 The warm-started row: ``lvstudio series`` on copies of frames t00 and t01; its report's
-``frames[1].time_s`` (frame 1's in-process time, following frame 0's fit) against TetGen's
-whole process on t01 (issue 8: within 1x); frame 1's mesh is read from the series' HDF5 file.
+``frames[1].time_s`` (frame 1's in-process time, following frame 0's fit; best of
+``--repeat`` series runs) against TetGen's whole process on t01 (issue 8: within 1x); frame
+1's mesh is read from the series' HDF5 file (the same in every run).
 """
 
 from __future__ import annotations
@@ -196,13 +197,17 @@ def warm_rows(work: Path, env, args) -> dict:
     out = folder / "series.xdmf"
     cmd = [sys.executable, "-m", "lvstudio", "series", *map(str, copies), "--faces", faces]
     cmd += ["-o", str(out), "-q", "--allow-invalid"]
-    run = peers.best_of(args.repeat, cmd, env)
-    report = json.loads(out.with_suffix(".json").read_text(encoding="utf-8"))
+    # Each run rewrites the report: frame 1's time is read after every one, best of them.
+    runs = []
+    for _ in range(args.repeat):
+        run = peers.run_timed(cmd, env)
+        report = json.loads(out.with_suffix(".json").read_text(encoding="utf-8"))
+        runs.append((report["frames"][1]["time_s"], run.seconds, report["frames"][1]))
+    _, seconds, frame = min(runs, key=lambda r: r[0])
     with h5py.File(out.with_suffix(".h5"), "r") as h5:
         mesh = TetMesh(h5["frames/1/points"][()], h5["mesh/tets"][()])
     target, dist, surface = prepared(copies[1], faces, work)
-    frame = report["frames"][1]
-    setting = f"frame 1 of a {run.seconds:.2f} s series process"
+    setting = f"frame 1 of a {seconds:.2f} s series process"
     lv = measure(mesh, frame["time_s"], setting, target, dist)
     lv["report_fit_max_rel"] = frame["fit_max_rel"]
     tg = tetgen_row(surface, mesh.n_points, work, env, args, target, dist)
