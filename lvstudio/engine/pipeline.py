@@ -367,9 +367,7 @@ def optimise(mesh: TetMesh, params: FitParams, slide=None, probe=None, flip=None
     project = None
     q = mean_ratio(mesh.points, mesh.tets)
     if slide is not None:
-        near_poor = np.zeros(mesh.n_points, dtype=bool)
-        near_poor[mesh.tets[q < _SLIDE_BELOW].ravel()] = True
-        free |= slide[0] & near_poor
+        free |= slide[0] & cell_rings(mesh.tets, q < _SLIDE_BELOW, 1, mesh.n_points)
         bnd = BoundaryTopology.of(mesh)
         h = bnd.mean_edge(mesh.points[bnd.vertices])
         project = Leashed(slide[1], mesh.points.copy(), _LEASH * h)
@@ -438,8 +436,7 @@ def _polish(mesh, q, free, interior, slide, keeping_cover, iterations: int) -> T
         # The boundary vertices of the very worst cells slide too, pinned ones included:
         # where a crease of the target is finer than the template (the phantom's aortic
         # lip at 3.8k), the worst cells have only pinned vertices to move.
-        poorest = np.zeros(mesh.n_points, dtype=bool)
-        poorest[mesh.tets[q < _RELEASE_BELOW].ravel()] = True
+        poorest = cell_rings(mesh.tets, q < _RELEASE_BELOW, 1, mesh.n_points)
         free = free | (poorest & ~interior)
     # Off the leash: on the 160-degree cap the worst cell's released vertices had to go
     # farther (min quality 0.196 leashed, 0.207 not).
@@ -453,8 +450,7 @@ def _raise_minimum(mesh: TetMesh, q: np.ndarray, free: np.ndarray, project_for, 
     sum of ``1/mu`` that :func:`smooth_quality` lowers settles where a vertex's one poor cell
     is outweighed by its many good ones."""
     for _ in range(_WORST_ROUNDS):
-        near = np.zeros(mesh.n_points, dtype=bool)
-        near[mesh.tets[q < _WORST_BELOW].ravel()] = True
+        near = cell_rings(mesh.tets, q < _WORST_BELOW, 1, mesh.n_points)
         if not (near & free).any():
             break
         mesh = smooth_quality(
