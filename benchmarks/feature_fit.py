@@ -202,8 +202,8 @@ def warm_rows(work: Path, env, args) -> dict:
     for _ in range(args.repeat):
         run = peers.run_timed(cmd, env)
         report = json.loads(out.with_suffix(".json").read_text(encoding="utf-8"))
-        runs.append((report["frames"][1]["time_s"], run.seconds, report["frames"][1]))
-    _, seconds, frame = min(runs, key=lambda r: r[0])
+        runs.append((run.seconds, report["frames"][1]))
+    seconds, frame = min(runs, key=lambda r: r[1]["time_s"])
     with h5py.File(out.with_suffix(".h5"), "r") as h5:
         mesh = TetMesh(h5["frames/1/points"][()], h5["mesh/tets"][()])
     target, dist, surface = prepared(copies[1], faces, work)
