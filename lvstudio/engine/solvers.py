@@ -62,19 +62,22 @@ class SPDSolver:
             self._lu = spla.splu(self.A.tocsc())
         else:
             B = near_nullspace if near_nullspace is not None else np.ones((n, 1))
-            # Local Jacobi weighting instead of pyamg's default spectral-radius estimate,
-            # which starts from a random vector: same CG iterations, faster setup, and the
-            # same result on every run. The coarsest level is solved by a sparse LU, so
-            # coarsening stops where a direct solve is cheap: at 27.6k one level earlier
-            # (915 rows), which skips a level whose weighting took 38 ms of a 65 ms setup
-            # (scipy sums the duplicates of a block matrix's abs() in a Python loop).
+            # The finest prolongator is smoothed with local Jacobi weighting instead of
+            # pyamg's default spectral-radius estimate, which starts from a random vector:
+            # same CG iterations, faster setup, and the same result on every run. Coarser
+            # levels keep their tentative prolongators: smoothing them took 20-40 ms of a
+            # 55 ms setup (scipy sums the duplicates of a block matrix's abs() in a Python
+            # loop) and saved almost no iterations (the snap of a 23k-vertex frame: 206 with
+            # it, 213 without). The coarsest level is solved by a sparse LU, so coarsening
+            # stops where a direct solve is cheap.
             ml = pyamg.smoothed_aggregation_solver(
                 self.A,
                 B=B,
                 max_coarse=TOL.direct_solver_max_unknowns,
                 coarse_solver="splu",
-                smooth=("jacobi", {"weighting": "local"}),
+                smooth=[("jacobi", {"weighting": "local"}), None],
             )
+            _scalar_levels_as_csr(ml)
             self._M = ml.aspreconditioner(cycle="V")
 
     def with_matrix(self, A: sp.spmatrix) -> SPDSolver:
@@ -122,6 +125,20 @@ class SPDSolver:
             res = np.linalg.norm(b - self.A @ x) / np.linalg.norm(b)
             log.warning("CG stopped after %d iterations at relative residual %.2e", count[0], res)
         return x
+
+
+def _scalar_levels_as_csr(ml: pyamg.MultilevelSolver) -> None:
+    """Store the hierarchy's 1x1-block BSR matrices as CSR, in place.
+
+    pyamg's coarse operators and transfers come out as BSR even for a scalar problem, and its
+    Gauss-Seidel kernel for BSR is ~15x slower per nonzero than the CSR one: converting them
+    takes a third off each CG solve (same iterates up to round-off).
+    """
+    for level in ml.levels:
+        for name in ("A", "P", "R"):
+            M = getattr(level, name, None)
+            if M is not None and M.format == "bsr" and M.blocksize == (1, 1):
+                setattr(level, name, M.tocsr())
 
 
 def solve_spd(A: sp.spmatrix, b: np.ndarray, method: str = "auto", **kw) -> np.ndarray:
