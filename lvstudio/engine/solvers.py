@@ -65,8 +65,8 @@ class SPDSolver:
             # The finest prolongator is smoothed with local Jacobi weighting instead of
             # pyamg's default spectral-radius estimate, which starts from a random vector:
             # same CG iterations, faster setup, and the same result on every run. Coarser
-            # levels keep their tentative prolongators: smoothing them took 20-40 ms of a
-            # 55 ms setup (scipy sums the duplicates of a block matrix's abs() in a Python
+            # levels keep their tentative prolongators: smoothing them took 25-40 ms of a
+            # 60 ms setup (scipy sums the duplicates of a block matrix's abs() in a Python
             # loop) and saved almost no iterations (the snap of a 23k-vertex frame: 206 with
             # it, 213 without). The coarsest level is solved by a sparse LU, so coarsening
             # stops where a direct solve is cheap.
