@@ -55,7 +55,7 @@ def rough(ball) -> TetMesh:
 
 def test_colouring_gives_independent_sets(ball):
     free = interior(ball)
-    colour = _colouring(ball.tets, free)
+    colour = _colouring(ball.edges, free)
     assert np.all((colour >= 0) == free)
     c = np.where(ball.tets >= 0, colour[ball.tets], -1)
     for i in range(4):

@@ -33,6 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
+from ._arrays import ramp
 from .sphere_map import unit
 from .surface import face_cross, vertex_normals
 from .tetmesh import TetMesh, cell_rings, signed_volumes, unique_edges, unique_rows
@@ -146,38 +147,72 @@ def _terms(points: np.ndarray, star: _Star) -> _Terms:
 
 
 _STARS: dict[tuple[int, bytes], tuple[weakref.ref, list[_Star]]] = {}
+_INCIDENCE: dict[tuple[int, int], tuple[weakref.ref, _Incidence]] = {}
 _CACHE_MAX_CELLS = 500_000
 
 
-def _stars_cached(tets: np.ndarray, free: np.ndarray) -> list[_Star]:
-    """:func:`_stars`, remembered per (read-only) connectivity and free mask: the pipeline
-    optimises the same template connectivity at every frame."""
-    key = (id(tets), np.packbits(free).tobytes())
-    hit = _STARS.get(key)
+@dataclass(frozen=True)
+class _Incidence:
+    """What the stars of every free mask of one connectivity share.
+
+    edges : (e, 2) int64, the unique edges. rows : (4m, 4) int64, the rows ``tets[c, _STAR[k]]``
+    (vertex ``tets[c, k]`` first) ordered by that vertex, and by cell for one vertex.
+    starts : (n + 1,) int64, vertex ``v``'s rows are ``rows[starts[v]:starts[v + 1]]``.
+    """
+
+    edges: np.ndarray
+    rows: np.ndarray
+    starts: np.ndarray
+
+    @classmethod
+    def of(cls, tets: np.ndarray, n: int) -> _Incidence:
+        rows = tets[:, _STAR].reshape(-1, 4)
+        rows = rows[np.argsort(rows[:, 0], kind="stable")]
+        starts = np.searchsorted(rows[:, 0], np.arange(n + 1))
+        return cls(unique_edges(tets), rows, starts)
+
+
+def _cached(cache: dict, key, tets: np.ndarray, compute):
+    """``compute()``, remembered under ``key`` while ``tets`` lives -- for a read-only
+    connectivity that is not huge (the pipeline optimises the same template connectivity at
+    every frame; the stars, like the incidence, take ~130 bytes per cell)."""
+    hit = cache.get(key)
     if hit is not None and hit[0]() is tets:
         return hit[1]
-    stars = _stars(tets, free)
-    # Not for huge meshes: the stars take ~130 bytes per cell.
+    value = compute()
     if not tets.flags.writeable and len(tets) <= _CACHE_MAX_CELLS:
-        for k in [k for k, (ref, _) in _STARS.items() if ref() is None]:
-            del _STARS[k]
-        while len(_STARS) >= 4:
-            del _STARS[next(iter(_STARS))]
-        _STARS[key] = (weakref.ref(tets), stars)
-    return stars
+        for k in [k for k, (ref, _) in cache.items() if ref() is None]:
+            del cache[k]
+        while len(cache) >= 4:
+            del cache[next(iter(cache))]
+        cache[key] = (weakref.ref(tets), value)
+    return value
+
+
+def _stars_cached(tets: np.ndarray, free: np.ndarray) -> list[_Star]:
+    """:func:`_stars`, remembered per connectivity and free mask."""
+    key = (id(tets), np.packbits(free).tobytes())
+    return _cached(_STARS, key, tets, lambda: _stars(tets, free))
 
 
 def _stars(tets: np.ndarray, free: np.ndarray) -> list[_Star]:
     """The independent sets of the free vertices, with their incident cells."""
-    # Only the cells with a free vertex matter (all of them when smoothing the interior, a
-    # few hundred of 10^5 when optimising the worst cells).
-    tets = tets[free[tets].any(axis=1)]
-    colour = _colouring(tets, free)
-    local = tets[:, _STAR].reshape(-1, 4)  # row 4c + k: vertex tets[c, k] first
-    keep = free[local[:, 0]]
-    local = local[keep]
-    key = colour[local[:, 0]] * len(free) + local[:, 0]
-    local = local[np.argsort(key, kind="stable")]
+    n = len(free)
+    touched = free[tets].any(axis=1)
+    if 4 * np.count_nonzero(touched) < len(tets):
+        # The vertices of a few poor cells (a few hundred of 10^5 cells): their cells have
+        # every row and every edge of theirs, and are quicker to sort than all cells.
+        inc = _Incidence.of(tets[touched], n)
+    else:
+        inc = _cached(_INCIDENCE, (id(tets), n), tets, lambda: _Incidence.of(tets, n))
+    colour = _colouring(inc.edges, free)
+    # The free vertices that have cells, by colour and then by index, and their rows.
+    v = np.flatnonzero(free)
+    count = inc.starts[v + 1] - inc.starts[v]
+    v, count = v[count > 0], count[count > 0]
+    order = np.argsort(colour[v], kind="stable")
+    v, count = v[order], count[order]
+    local = inc.rows[np.repeat(inc.starts[v], count) + ramp(count)]
     col = colour[local[:, 0]]
     bounds = np.searchsorted(col, np.arange(int(col.max()) + 2 if len(col) else 0))
     stars = []
@@ -189,13 +224,13 @@ def _stars(tets: np.ndarray, free: np.ndarray) -> list[_Star]:
     return stars
 
 
-def _colouring(tets: np.ndarray, free: np.ndarray) -> np.ndarray:
+def _colouring(edges: np.ndarray, free: np.ndarray) -> np.ndarray:
     """(n,) int64 colour of every free vertex (``-1`` elsewhere); vertices of one colour never
-    share a cell. Jones–Plassmann: in each round the uncoloured vertices whose (fixed, seeded)
-    priority beats all uncoloured neighbours take the smallest colour their neighbours lack."""
+    share an edge of ``edges (e, 2)`` (for a mesh's edges: never share a cell). Jones–Plassmann:
+    in each round the uncoloured vertices whose (fixed, seeded) priority beats all uncoloured
+    neighbours take the smallest colour their neighbours lack."""
     n = len(free)
-    e = unique_edges(tets)
-    e = e[free[e[:, 0]] & free[e[:, 1]]]
+    e = edges[free[edges[:, 0]] & free[edges[:, 1]]]
     src, dst = np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]]
     prio = np.random.default_rng(0).permutation(n)
     colour = np.full(n, -1, dtype=np.int64)
