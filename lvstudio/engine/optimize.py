@@ -422,6 +422,8 @@ def _optimise(mesh, free, iterations, project, untangling: bool, power=1.0) -> T
         project=project,
         power=power,
     )
+    # The facets round the sliding vertices give them the normals all facets would.
+    facets = facets[cfg.slide[facets].any(axis=1)]
     points = mesh.points.copy()
     stars = _stars_cached(tets, free)
     # Only vertices whose cells changed since their last visit are worth another try; the
@@ -433,7 +435,7 @@ def _optimise(mesh, free, iterations, project, untangling: bool, power=1.0) -> T
         reach = free & cell_rings(tets, inverted, _UNTANGLE_RINGS, len(free))
     invalid, since = None, 0
     for it in range(iterations):
-        normals = vertex_normals(points, facets) if cfg.slide.any() else None
+        normals = vertex_normals(points, facets) if len(facets) else None
         n_moved = 0
         for star in stars:
             sub = star.subset(active[star.vertices])
