@@ -350,11 +350,7 @@ def map_boundary(
         evened = x
         for k in np.unique(region):
             mine = (region == k) & ~held & band
-            # Only the facets within a ring of the moving vertices: their normals and every
-            # moving vertex's neighbours are as on the whole boundary, at a third of the cost.
-            near = mine | (ring @ mine > 0)
-            faces = bnd.local[near[bnd.local].any(axis=1)]
-            x = relax_on_surface(x, faces, parts.project(k), iterations=passes, fixed=~mine)
+            x = relax_on_surface(x, bnd.local, parts.project(k), iterations=passes, fixed=~mine)
         x = _undo_turned_over(x, evened, bnd.local, parts)
         info["rim_band"] = {"edges": rings, "passes": passes}
     x, info["coverage"] = _cover(x, bnd.local, region, held, target, parts, cover)

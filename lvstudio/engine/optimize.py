@@ -563,13 +563,20 @@ def relax_on_surface(
     x = np.array(points, dtype=np.float64)
     faces = np.asarray(faces, dtype=np.int64)
     n = len(x)
+    movable = np.zeros(n, dtype=bool)
+    movable[faces.ravel()] = True
+    if fixed is not None:
+        movable &= ~np.asarray(fixed, dtype=bool)
+    # Only the triangles within a ring of the moving vertices: their normals and every moving
+    # vertex's neighbours are as on the whole surface (a rim band's passes: a third of the
+    # cost), and no other triangle can fold.
+    near = np.zeros(n, dtype=bool)
+    near[faces[movable[faces].any(axis=1)].ravel()] = True
+    faces = faces[near[faces].any(axis=1)]
     e = unique_rows(np.sort(faces[:, [[0, 1], [1, 2], [2, 0]]].reshape(-1, 2), axis=1))
     ij = (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])
     A = sp.csr_matrix(sp.coo_matrix((np.ones(2 * len(e)), ij), shape=(n, n)))
     deg = np.asarray(A.sum(axis=1)).ravel()
-    movable = deg > 0
-    if fixed is not None:
-        movable &= ~np.asarray(fixed, dtype=bool)
     for _ in range(iterations):
         normals = vertex_normals(x, faces)
         centroid = (A @ x) / np.maximum(deg, 1)[:, None]
