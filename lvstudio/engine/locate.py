@@ -141,24 +141,38 @@ def cell_neighbours(tets: np.ndarray) -> np.ndarray:
     return out.reshape(-1, 4)
 
 
-def prolongation_matrix(
-    coarse: TetMesh, fine_points: np.ndarray, extrapolate: bool = True
-) -> sp.csr_matrix:
-    """``P (q, n_coarse)`` with ``P @ u`` the P1 interpolant of coarse vertex values ``u`` at
-    ``fine_points (q, 3)``. Rows sum to 1.
+def p1_weights(
+    coarse: TetMesh, points: np.ndarray, extrapolate: bool = True
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(vertices (q, 4) int64, weights (q, 4) float64)``: the vertices of the cell of
+    ``coarse`` that holds each of ``points (q, 3)`` and the point's barycentric coordinates in
+    it (summing to 1), so that ``sum(weights * u[vertices], 1)`` is the P1 interpolant of
+    vertex values ``u`` there.
 
     Points outside ``coarse`` (the fine ball's boundary vertices lie on the sphere, just outside
     the coarse ball's inscribed polyhedron) take the linear extension of their nearest cell
     (``extrapolate=True``: exact for linear fields) or its clamped value (``False``).
     """
     loc = Locator(coarse)
-    fine_points = np.asarray(fine_points, dtype=np.float64)
-    cells, bary, inside = loc.locate(fine_points, return_inside=True)
+    points = np.asarray(points, dtype=np.float64)
+    cells, bary, inside = loc.locate(points, return_inside=True)
     if extrapolate:
-        bary[~inside] = loc.barycentric(cells[~inside], fine_points[~inside])
-    q = len(cells)
-    rows = np.repeat(np.arange(q), 4)
-    P = sp.coo_matrix(
-        (bary.ravel(), (rows, coarse.tets[cells].ravel())), shape=(q, coarse.n_points)
-    )
-    return P.tocsr()
+        bary[~inside] = loc.barycentric(cells[~inside], points[~inside])
+    return coarse.tets[cells], bary
+
+
+def weights_matrix(vertices: np.ndarray, weights: np.ndarray, n: int) -> sp.csr_matrix:
+    """``P (q, n)`` whose row ``i`` has ``weights[i]`` in the columns ``vertices[i]``
+    (both ``(q, k)``)."""
+    q, k = vertices.shape
+    rows = np.repeat(np.arange(q), k)
+    return sp.coo_matrix((weights.ravel(), (rows, vertices.ravel())), shape=(q, n)).tocsr()
+
+
+def prolongation_matrix(
+    coarse: TetMesh, fine_points: np.ndarray, extrapolate: bool = True
+) -> sp.csr_matrix:
+    """``P (q, n_coarse)`` with ``P @ u`` the P1 interpolant of coarse vertex values ``u`` at
+    ``fine_points (q, 3)`` (:func:`p1_weights`). Rows sum to 1."""
+    vertices, weights = p1_weights(coarse, fine_points, extrapolate)
+    return weights_matrix(vertices, weights, coarse.n_points)
