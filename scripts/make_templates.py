@@ -28,6 +28,7 @@ Usage::
     python scripts/make_templates.py ball       # only some shapes
     python scripts/make_templates.py --compare  # the mesher options behind the choice
     python scripts/make_templates.py --stretch  # placement stretch: ball vs spheroids
+    python scripts/make_templates.py --facts    # the shipped meshes again, with their facts
 """
 
 from __future__ import annotations
@@ -264,11 +265,30 @@ def stretch() -> None:
         print(f"{r:>6.2f} " + " ".join(f"{c:>22}" for c in cells))
 
 
+def refresh_facts(shapes, out: Path) -> None:
+    """Save the templates of ``shapes`` in ``out`` again, their meshes (and ``edge_parents``)
+    as they are, with the :func:`lvstudio.engine.templates.template_facts` of this version."""
+    for shape in shapes:
+        coarse = None
+        for size in ("3.8k", "27.6k"):
+            path = out / TEMPLATE_FILES[f"{shape}-{size}"]
+            with np.load(path) as data:
+                mesh = TetMesh(data["points"], data["tets"])
+                edge_parents = data["edge_parents"] if "edge_parents" in data.files else None
+            companion = coarse if shape in GRADED and size == "27.6k" else None
+            save_template(mesh, path, edge_parents=edge_parents, companion=companion)
+            print(f"{path.name}: {path.stat().st_size} bytes", flush=True)
+            coarse = mesh
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("shapes", nargs="*", help=f"some of {', '.join(SHAPES)} (default: all)")
     parser.add_argument("--compare", action="store_true", help="print the options, write nothing")
     parser.add_argument("--stretch", action="store_true", help="print placement stretch losses")
+    parser.add_argument(
+        "--facts", action="store_true", help="save the templates in --out again with their facts"
+    )
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT)
     args = parser.parse_args(argv)
     unknown = sorted(set(args.shapes) - set(SHAPES))
@@ -279,6 +299,9 @@ def main(argv: list[str] | None = None) -> None:
         return
     if args.stretch:
         stretch()
+        return
+    if args.facts:
+        refresh_facts(args.shapes or SHAPES, args.out)
         return
     args.out = args.out.resolve()
     args.out.mkdir(parents=True, exist_ok=True)
@@ -297,7 +320,8 @@ def main(argv: list[str] | None = None) -> None:
         for (mesh, edge_parents, seconds), size in zip(made, ("3.8k", "27.6k"), strict=True):
             name = f"{shape}-{size}"
             path = args.out / TEMPLATE_FILES[name]
-            save_template(mesh, path, edge_parents=edge_parents)
+            companion = coarse if shape in GRADED and size == "27.6k" else None
+            save_template(mesh, path, edge_parents=edge_parents, companion=companion)
             t = time.perf_counter()
             # Timed as the built-in template (assets/templates), else as a user's file.
             clear_cache()

@@ -10,6 +10,7 @@ import pytest
 from lvstudio.engine import templates
 from lvstudio.engine.assets import asset_path
 from lvstudio.engine.errors import InputError, ParameterError
+from lvstudio.engine.locate import prolongation_matrix
 from lvstudio.engine.placement import SolidMoments, mesh_moments
 from lvstudio.engine.refine import refine_uniform
 from lvstudio.engine.surface_io import read_surface
@@ -24,7 +25,7 @@ from lvstudio.engine.templates import (
     save_template,
     semi_axes,
 )
-from lvstudio.engine.tetmesh import TetMesh
+from lvstudio.engine.tetmesh import TetMesh, boundary_facets
 from lvstudio.engine.validation import ellipsoid_target
 
 SPHERE = 4.0 / 3.0 * np.pi
@@ -174,23 +175,38 @@ def test_prolongation_interpolates_at_the_nominal_positions(name):
 
 
 @pytest.mark.parametrize("shape", templates.GRADED)
-def test_a_graded_template_is_not_taken_for_its_companions_refinement(shape):
+def test_a_graded_template_carries_the_p1_weights_of_its_vertices_in_its_companion(shape):
     fine, coarse = f"{shape}-27.6k", f"{shape}-3.8k"
-    assert templates.coarse_companion(fine) == coarse  # flowed, and carried by point location
-    assert not templates.refined_from(fine, coarse)
-    assert not templates.refined_from(f"{shape}-200k", coarse)
-    assert templates.refined_from(f"{shape}-200k", fine)
+    assert templates.coarse_companion(fine) == coarse  # flowed, then carried over
     with pytest.raises(InputError, match="is not the refinement"):
-        load_refinement(fine)
-    with pytest.raises(InputError, match="is not refined from"):
-        templates.prolongation(fine)
+        load_refinement(fine)  # not nested in it
+    P = templates.prolongation(fine)
+    f, c = load_template(fine), load_template(coarse)
+    assert abs(P - prolongation_matrix(c, f.points)).max() == 0
+    A = np.array([[1.0, -2.0, 0.5], [0.0, 1.0, 2.0], [3.0, 0.0, -1.0]])
+    np.testing.assert_allclose(P @ (c.points @ A.T + 1), f.points @ A.T + 1, atol=1e-13)
+    assert templates.carried_from(f"{shape}-200k", coarse)
+    assert templates.carried_from(f"{shape}-200k", fine)
+    assert not templates.carried_from(coarse, fine)
+
+
+@pytest.mark.parametrize("name", sorted(templates.TEMPLATE_FILES))
+def test_the_facts_saved_with_a_template_are_what_this_version_derives(name):
+    # They stand in for what a fit would derive (scripts/make_templates.py --facts).
+    mesh = load_template(name)
+    np.testing.assert_array_equal(mesh.boundary_facets(), boundary_facets(mesh.tets))
+    stored, derived = templates.stored_moments(name), mesh_moments(mesh)
+    assert stored.volume == pytest.approx(derived.volume, rel=1e-14)
+    for key in ("centroid", "covariance", "third"):
+        np.testing.assert_allclose(getattr(stored, key), getattr(derived, key), atol=1e-14)
 
 
 def test_the_ball_sizes_are_nested():
-    assert templates.refined_from("200k", "3.8k")
-    assert templates.refined_from("ball-27.6k", "ball-27.6k")
-    assert not templates.refined_from("ball-3.8k", "ball-27.6k")
-    assert not templates.refined_from("ball-27.6k", "prolate2-3.8k")
+    assert templates.carried_from("200k", "3.8k")
+    assert templates.carried_from("ball-27.6k", "ball-27.6k")
+    assert not templates.carried_from("ball-3.8k", "ball-27.6k")
+    assert not templates.carried_from("ball-27.6k", "prolate2-3.8k")
+    assert templates.stored_moments("mesh.vtu") is None  # a user's template has none
 
 
 def test_refinement_errors():
@@ -198,13 +214,10 @@ def test_refinement_errors():
         load_refinement("3.8k")
     with pytest.raises(InputError, match=r"'mesh\.vtu' is not the refinement"):
         load_refinement("mesh.vtu")
-    with pytest.raises(InputError, match=r"'prolate2-27\.6k' is not refined from 'ball-3\.8k'"):
+    with pytest.raises(InputError, match=r"'prolate2-27\.6k' is not carried from 'ball-3\.8k'"):
         templates.prolongation("prolate2-27.6k", "ball-3.8k")
     with pytest.raises(InputError, match=r"template '3\.8k' has no coarse companion"):
         templates.prolongation("3.8k")
-
-
-# --- names and the automatic choice -------------------------------------------------------
 
 
 def test_aliases_and_memory_cache():
@@ -349,6 +362,8 @@ def test_refined_template_is_made_once_and_cached_on_disk(tmp_path, monkeypatch)
         assert len(made) == 1
         np.testing.assert_array_equal(again.points, m.points)
         np.testing.assert_array_equal(again.tets, m.tets)
+        np.testing.assert_array_equal(again.boundary_facets(), boundary_facets(m.tets))
+        assert templates.stored_moments("prolate2-test").volume == pytest.approx(m.volume)
         # A damaged cache file is ignored and replaced.
         files[0].write_bytes(b"not a zip")
         templates.clear_cache()
@@ -359,6 +374,27 @@ def test_refined_template_is_made_once_and_cached_on_disk(tmp_path, monkeypatch)
         assert len(made) == 2
     finally:
         templates.clear_cache()
+
+
+def test_a_template_made_on_demand_has_its_facts_when_it_cannot_be_cached(
+    tmp_path, monkeypatch, caplog
+):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(blocker))  # no cache directory can be made there
+    monkeypatch.setitem(templates.REFINED, "prolate2-test", ("prolate2-3.8k", "test-recipe"))
+    monkeypatch.setitem(templates.NESTED, "prolate2-test", "prolate2-3.8k")
+    refine = templates.refine_spheroid
+    monkeypatch.setattr(templates, "refine_spheroid", lambda m, a: refine(m, a, iterations=1))
+    templates.clear_cache()
+    try:
+        m = load_template("prolate2-test")
+        moments = templates.stored_moments("prolate2-test")
+    finally:
+        templates.clear_cache()
+    assert "could not cache prolate2-test" in caplog.text
+    np.testing.assert_array_equal(m.boundary_facets(), boundary_facets(m.tets))
+    np.testing.assert_allclose(moments.covariance, mesh_moments(m).covariance, atol=1e-14)
 
 
 @pytest.mark.slow

@@ -50,7 +50,6 @@ from .flips import flip_poor_cells
 from .flow import BoundaryTopology, gvf_flow
 from .grid import BoxGrid
 from .gvf import solve_gvf
-from .locate import prolongation_matrix
 from .optimize import Leashed, relax_on_surface, smooth_quality, untangle
 from .params import FitParams
 from .placement import apply_map, mesh_moments, placing_map
@@ -163,9 +162,8 @@ def _default_events(target: Target, params: FitParams, given: TetMesh | None):
         fine_ref = templates.load_template(name)
         coarse_name = templates.coarse_companion(name) if params.flow.coarse else None
         coarse_ref = templates.load_template(coarse_name) if coarse_name else None
-        A, b = placing_map(
-            mesh_moments(fine_ref), target.moments, params.placement.method, params.placement.scale
-        )
+        moments = templates.stored_moments(name) or mesh_moments(fine_ref)
+        A, b = placing_map(moments, target.moments, params.placement.method, params.placement.scale)
         fine = fine_ref.with_points(apply_map(fine_ref.points, A, b))
         coarse = (
             None
@@ -234,12 +232,7 @@ def _default_events(target: Target, params: FitParams, given: TetMesh | None):
 
     # -- carry the motion to the fine mesh, snap, relax -------------------------------------
     if coarse is not None:
-        # Nested templates carry their refinement; others are related by point location.
-        P = (
-            templates.prolongation(name, coarse_name)
-            if templates.refined_from(name, coarse_name)
-            else prolongation_matrix(coarse, fine.points)
-        )
+        P = templates.prolongation(name, coarse_name)
         flowed = fine.points + P @ (outcome.points - coarse.points)
     else:
         flowed = outcome.points

@@ -62,10 +62,11 @@ from ._arrays import frozen
 from .assets import asset_path
 from .atomic import atomic_path
 from .errors import InputError, ParameterError
+from .locate import p1_weights, weights_matrix
 from .optimize import Projector, smooth_quality, untangle
-from .placement import SolidMoments
+from .placement import SolidMoments, mesh_moments
 from .refine import Refinement, refine_uniform
-from .tetmesh import TetMesh, all_faces, unique_edges, unique_rows
+from .tetmesh import TetMesh, all_faces, boundary_facets, unique_edges, unique_rows
 from .tolerances import TOL
 
 log = logging.getLogger(__name__)
@@ -82,14 +83,15 @@ REFINED = {f"{s}-200k": (f"{s}-27.6k", "refine_spheroid-1") for s in SHAPES}
 #: placement puts the base (the orifices) and the apex (``scripts/make_templates.py``).
 GRADED = tuple(s for s in SHAPES if s != "ball")
 #: Refined template -> the template it is the uniform refinement of. A graded template is not
-#: nested in its uniform 3.8k companion (the flow's motion is carried over by point location).
+#: nested in its uniform 3.8k companion (the flow's motion is carried over by the P1 weights of
+#: its vertices in the companion's cells, saved with it: :func:`template_facts`).
 NESTED = {
     f"{s}-{b}": f"{s}-{a}"
     for s in SHAPES
     for a, b in itertools.pairwise(SIZES)
     if not (s in GRADED and b == "27.6k")
 }
-#: The template a fit may flow first and carry over (:func:`.locate.prolongation_matrix`):
+#: The template a fit may flow first and carry over (:func:`prolongation`):
 #: the flow only brings the boundary near the target, which snapping then finishes.
 COARSE = {f"{s}-{z}": f"{s}-{SIZES[0]}" for s in SHAPES for z in SIZES[1:]}
 ALIASES = {z: f"ball-{z}" for z in SIZES} | {"refined": "ball-200k"}
@@ -240,64 +242,108 @@ def load_refinement(name: str) -> tuple[str, Refinement]:
     return NESTED[key], _refinement(key)
 
 
-def refined_from(fine: str, coarse: str) -> bool:
-    """Whether the built-in template ``fine`` is ``coarse`` or refined from it through
-    :data:`NESTED` (names or aliases)."""
-    name, target = _canonical(fine), _canonical(coarse)
-    while name != target and name in NESTED:
-        name = NESTED[name]
-    return name == target
-
-
 def prolongation(fine: str, coarse: str | None = None) -> sp.csr_matrix:
-    """``P (n_fine, n_coarse)``: coarse vertex values to the vertices of the nested built-in
-    template ``fine``, through the chain of refinements down to ``coarse`` (default: the coarse
-    companion). One level takes a coarse vertex's value or the mean of a coarse edge's two;
-    rows sum to 1. That is exact P1 interpolation at the nominal (unoptimised) positions: for
-    the shipped templates it differs from :func:`.locate.prolongation_matrix` at the moved
-    positions by a fraction of the vertex moves times the field's gradient.
+    """``P (n_fine, n_coarse)``: coarse vertex values to the vertices of the built-in template
+    ``fine``, down the chain of its refinements and its graded step to ``coarse`` (default:
+    the coarse companion); rows sum to 1.
+
+    A refinement takes a coarse vertex's value or the mean of a coarse edge's two: exact P1
+    interpolation at the nominal (unoptimised) positions, which for the shipped templates
+    differs from :func:`.locate.prolongation_matrix` at the moved positions by a fraction of
+    the vertex moves times the field's gradient. A graded template, which is not nested in its
+    companion, carries the P1 weights of its vertices in the companion's cells
+    (:func:`save_template`): exact P1 interpolation at its positions.
 
     Raises
     ------
     InputError
-        If ``coarse`` is not ``fine`` or one of its ancestors in :data:`NESTED` (or, without
-        ``coarse``, if ``fine`` has no coarse companion).
+        If ``coarse`` is not ``fine`` or down its chain (or, without ``coarse``, if ``fine``
+        has no coarse companion).
     """
     name = _canonical(fine)
     target = _canonical(coarse) if coarse is not None else coarse_companion(name)
     if target is None:
         raise InputError(f"template {str(fine)!r} has no coarse companion")
-    if not refined_from(name, target):
-        raise InputError(f"template {str(fine)!r} is not refined from {target!r}")
+    if not carried_from(name, target):
+        raise InputError(f"template {str(fine)!r} is not carried from {target!r}")
     P = sp.identity(load_template(name).n_points, format="csr")
     while name != target:
-        parent, ref = load_refinement(name)
-        nc, ne = ref.n_coarse, len(ref.edge_parents)
-        rows = np.concatenate([np.arange(nc), np.repeat(nc + np.arange(ne), 2)])
-        cols = np.concatenate([np.arange(nc), ref.edge_parents.ravel()])
-        vals = np.concatenate([np.ones(nc), np.full(2 * ne, 0.5)])
-        P = P @ sp.csr_matrix((vals, (rows, cols)), shape=(nc + ne, nc))
+        if name in NESTED:
+            parent, ref = load_refinement(name)
+            nc, ne = ref.n_coarse, len(ref.edge_parents)
+            rows = np.concatenate([np.arange(nc), np.repeat(nc + np.arange(ne), 2)])
+            cols = np.concatenate([np.arange(nc), ref.edge_parents.ravel()])
+            vals = np.concatenate([np.ones(nc), np.full(2 * ne, 0.5)])
+            step = sp.csr_matrix((vals, (rows, cols)), shape=(nc + ne, nc))
+        else:
+            parent = COARSE[name]
+            step = weights_matrix(*_companion_weights(name), load_template(parent).n_points)
+        P = P @ step
         name = parent
     return P.tocsr()
+
+
+def carried_from(fine: str, coarse: str) -> bool:
+    """Whether :func:`prolongation` carries values of the built-in template ``coarse`` to
+    ``fine``: ``coarse`` is ``fine``, one of its ancestors in :data:`NESTED`, or the companion
+    of a graded template in that chain."""
+    name, target = _canonical(fine), _canonical(coarse)
+    while name != target and (name in NESTED or name in _GRADED_STEP):
+        name = NESTED.get(name) or COARSE[name]
+    return name == target
+
+
+def _companion_weights(name: str) -> tuple[np.ndarray, np.ndarray]:
+    """``(vertices (n, 4), weights (n, 4))``: the P1 weights of the graded template ``name``'s
+    vertices in the cells of its coarse companion."""
+    facts = _builtin_and_facts(name)[1]
+    return facts["companion_vertices"], facts["companion_weights"]
+
+
+def stored_moments(name_or_path: str | os.PathLike) -> SolidMoments | None:
+    """:func:`.placement.mesh_moments` of a built-in template, as saved with it; ``None`` for
+    a template read from a user's file."""
+    name = _canonical(name_or_path)
+    if name not in TEMPLATE_FILES and name not in REFINED:
+        return None
+    f = _builtin_and_facts(name)[1]
+    return SolidMoments(float(f["volume"]), f["centroid"], f["covariance"], f["third_moment"])
 
 
 def clear_cache() -> None:
     """Forget the templates loaded so far (the disk cache stays)."""
     _refinement.cache_clear()
-    _builtin.cache_clear()
+    _builtin_and_facts.cache_clear()
+
+
+def _builtin(name: str) -> TetMesh:
+    return _builtin_and_facts(name)[0]
 
 
 @functools.cache
-def _builtin(name: str) -> TetMesh:
+def _builtin_and_facts(name: str) -> tuple[TetMesh, dict[str, np.ndarray]]:
+    """A built-in template and its :func:`template_facts`, as saved with it; its boundary
+    facets are the mesh's own (``TetMesh.boundary_facets`` does not derive them again)."""
     if name in TEMPLATE_FILES:
-        return _read_npz(asset_path("templates", TEMPLATE_FILES[name]))
+        path = asset_path("templates", TEMPLATE_FILES[name])
+        mesh, facts = _read_npz(path), _read_facts(path)
+    else:
+        mesh, facts = _made_on_demand(name)
+    if not set(FACTS) <= set(facts):  # not saved: a template made on demand but not cached
+        coarse = COARSE[name] if name in _GRADED_STEP else None
+        facts = template_facts(mesh, None if coarse is None else _builtin(coarse))
+    mesh.topology("facets", lambda _: facts["facets"])
+    return mesh, facts
+
+
+def _made_on_demand(name: str) -> tuple[TetMesh, dict[str, np.ndarray]]:
     source, recipe = REFINED[name]
     src_path = asset_path("templates", TEMPLATE_FILES[source])
     digest = hashlib.sha256(src_path.read_bytes() + recipe.encode()).hexdigest()[:16]
     cached = cache_dir() / f"{name}-{digest}.npz"
     if cached.is_file():
         try:
-            return _read_npz(cached)
+            return _read_npz(cached), _read_facts(cached)
         except InputError as err:
             log.warning("ignoring a damaged cache file: %s", err)
     log.info("making %s from %s (cached afterwards in %s)", name, source, cached.parent)
@@ -307,7 +353,8 @@ def _builtin(name: str) -> TetMesh:
         save_template(mesh, cached)
     except (OSError, InputError) as err:
         log.warning("could not cache %s: %s", name, err)
-    return mesh
+        return mesh, {}
+    return mesh, _read_facts(cached)
 
 
 @functools.cache
@@ -333,16 +380,57 @@ def cache_dir() -> Path:
 
 
 def save_template(
-    mesh: TetMesh, path: str | os.PathLike, edge_parents: np.ndarray | None = None
+    mesh: TetMesh,
+    path: str | os.PathLike,
+    edge_parents: np.ndarray | None = None,
+    companion: TetMesh | None = None,
 ) -> None:
     """Write ``mesh`` as a compressed template ``.npz`` (``points`` float64, ``tets`` int32,
-    and ``edge_parents (e, 2)`` int32 if given), atomically."""
+    and ``edge_parents (e, 2)`` int32 if given) with its :func:`template_facts`, atomically."""
     itype = np.int32 if mesh.n_points < 2**31 else np.int64
     arrays = {"points": mesh.points, "tets": mesh.tets.astype(itype)}
     if edge_parents is not None:
         arrays["edge_parents"] = np.asarray(edge_parents).astype(itype)
+    for key, value in template_facts(mesh, companion).items():
+        arrays[key] = value.astype(itype) if value.dtype.kind == "i" else value
     with atomic_path(path) as tmp, open(tmp, "wb") as f:
         np.savez_compressed(f, **arrays)
+
+
+#: What :func:`save_template` keeps beside a template's mesh (:func:`template_facts`).
+FACTS = ("facets", "volume", "centroid", "covariance", "third_moment")
+#: Graded templates: not nested in their coarse companion, they keep the P1 weights of their
+#: vertices in its cells (``companion_vertices``, ``companion_weights``).
+_GRADED_STEP = {f"{s}-27.6k" for s in GRADED}
+
+
+def template_facts(mesh: TetMesh, companion: TetMesh | None = None) -> dict[str, np.ndarray]:
+    """What a fit derives from a template alone, kept with it so that a fit need not derive it
+    again in every process (0.6-0.9 s for a 27.6k template): its boundary facets, its
+    :func:`.placement.mesh_moments` and, with a ``companion``, the P1 weights of its vertices
+    in the companion's cells (:func:`.locate.p1_weights`)."""
+    m = mesh_moments(mesh)
+    facts = {
+        "facets": boundary_facets(mesh.tets),
+        "volume": np.float64(m.volume),
+        "centroid": m.centroid,
+        "covariance": m.covariance,
+        "third_moment": m.third,
+    }
+    if companion is not None:
+        facts["companion_vertices"], facts["companion_weights"] = p1_weights(companion, mesh.points)
+    return facts
+
+
+def _read_facts(path: Path) -> dict[str, np.ndarray]:
+    """The :func:`template_facts` saved in ``path`` (read-only; indices as int64)."""
+    keys = (*FACTS, "companion_vertices", "companion_weights")
+    try:
+        with np.load(path) as data:
+            found = {k: data[k] for k in keys if k in data.files}
+    except (OSError, ValueError) as err:
+        raise InputError(f"{path}: not a template mesh ({err})") from err
+    return {k: frozen(v.astype(np.int64) if v.dtype.kind == "i" else v) for k, v in found.items()}
 
 
 def _read_npz(path: Path, key: str | None = None):

@@ -146,9 +146,8 @@ def _place(params: FitParams, target: Target, given: TetMesh | None) -> TetMesh:
     if given is not None:
         return given
     ref = templates.load_template(params.template)
-    A, b = placing_map(
-        mesh_moments(ref), target.moments, params.placement.method, params.placement.scale
-    )
+    moments = templates.stored_moments(params.template) or mesh_moments(ref)
+    A, b = placing_map(moments, target.moments, params.placement.method, params.placement.scale)
     return ref.with_points(apply_map(ref.points, A, b))
 
 
