@@ -23,7 +23,8 @@ Each shape comes in three sizes, named ``<shape>-<size>``:
   ``$XDG_CACHE_HOME/lvstudio`` (tens of seconds, once).
 
 The sizes are nested (:data:`NESTED`), but for the graded templates and their uniform 3.8k
-companions (the flow's motion is carried over by point location): each is the red refinement
+companions (the flow's motion is carried over by the P1 weights of the graded template's
+vertices in the companion's cells, saved with it): each is the red refinement
 (:func:`refine_spheroid`) of the next smaller one, with the new boundary vertices put on the
 analytic surface and then every vertex moved a little by the quality optimiser. The first
 ``n_coarse`` vertices of a refined template are the coarse vertices in order, vertex
@@ -40,9 +41,11 @@ resolve them, as it does not see the target: the pipeline first calls
 
 Any other argument is a path to a tetrahedral mesh in a format meshio reads (``.vtu``,
 ``.msh``, ``.xdmf``, ``.mesh``, ``.xml``, ...) or a template ``.npz``. Shipped templates are
-``.npz`` files with ``points (n, 3) float64``, ``tets (m, 4) int32`` and, for a nested one,
-``edge_parents (n - n_coarse, 2) int32`` (``scripts/make_templates.py`` makes them); they load
-in ~2 ms (3.8k) or ~30 ms (27.6k).
+``.npz`` files with ``points (n, 3) float64``, ``tets (m, 4) int32``, for a nested one
+``edge_parents (n - n_coarse, 2) int32``, and what a fit would otherwise derive from them in
+every process (:func:`template_facts`: boundary facets, moments, a graded template's companion
+weights); ``scripts/make_templates.py`` makes them. They load in ~3 ms (3.8k) or ~25 ms
+(27.6k).
 """
 
 from __future__ import annotations
