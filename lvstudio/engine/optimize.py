@@ -147,7 +147,6 @@ def _terms(points: np.ndarray, star: _Star) -> _Terms:
 
 
 _STARS: dict[tuple[int, bytes], tuple[weakref.ref, list[_Star]]] = {}
-_INCIDENCE: dict[tuple[int, int], tuple[weakref.ref, _Incidence]] = {}
 _CACHE_MAX_CELLS = 500_000
 
 
@@ -172,39 +171,37 @@ class _Incidence:
         return cls(unique_edges(tets), rows, starts)
 
 
-def _cached(cache: dict, key, tets: np.ndarray, compute):
-    """``compute()``, remembered under ``key`` while ``tets`` lives -- for a read-only
-    connectivity that is not huge (the pipeline optimises the same template connectivity at
-    every frame; the stars, like the incidence, take ~130 bytes per cell)."""
-    hit = cache.get(key)
+def _stars_cached(mesh: TetMesh, free: np.ndarray) -> list[_Star]:
+    """:func:`_stars`, remembered per (read-only) connectivity and free mask: the pipeline
+    optimises the same template connectivity at every frame."""
+    tets = mesh.tets
+    key = (id(tets), np.packbits(free).tobytes())
+    hit = _STARS.get(key)
     if hit is not None and hit[0]() is tets:
         return hit[1]
-    value = compute()
+    stars = _stars(mesh, free)
+    # Not for huge meshes: the stars take ~130 bytes per cell.
     if not tets.flags.writeable and len(tets) <= _CACHE_MAX_CELLS:
-        for k in [k for k, (ref, _) in cache.items() if ref() is None]:
-            del cache[k]
-        while len(cache) >= 4:
-            del cache[next(iter(cache))]
-        cache[key] = (weakref.ref(tets), value)
-    return value
+        for k in [k for k, (ref, _) in _STARS.items() if ref() is None]:
+            del _STARS[k]
+        while len(_STARS) >= 4:
+            del _STARS[next(iter(_STARS))]
+        _STARS[key] = (weakref.ref(tets), stars)
+    return stars
 
 
-def _stars_cached(tets: np.ndarray, free: np.ndarray) -> list[_Star]:
-    """:func:`_stars`, remembered per connectivity and free mask."""
-    key = (id(tets), np.packbits(free).tobytes())
-    return _cached(_STARS, key, tets, lambda: _stars(tets, free))
-
-
-def _stars(tets: np.ndarray, free: np.ndarray) -> list[_Star]:
+def _stars(mesh: TetMesh, free: np.ndarray) -> list[_Star]:
     """The independent sets of the free vertices, with their incident cells."""
-    n = len(free)
+    tets, n = mesh.tets, mesh.n_points
     touched = free[tets].any(axis=1)
     if 4 * np.count_nonzero(touched) < len(tets):
         # The vertices of a few poor cells (a few hundred of 10^5 cells): their cells have
         # every row and every edge of theirs, and are quicker to sort than all cells.
         inc = _Incidence.of(tets[touched], n)
+    elif len(tets) <= _CACHE_MAX_CELLS:  # not for huge meshes: ~130 bytes per cell
+        inc = mesh.topology("star incidence", lambda t: _Incidence.of(t, n))
     else:
-        inc = _cached(_INCIDENCE, (id(tets), n), tets, lambda: _Incidence.of(tets, n))
+        inc = _Incidence.of(tets, n)
     colour = _colouring(inc.edges, free)
     # The free vertices that have cells, by colour and then by index, and their rows.
     v = np.flatnonzero(free)
@@ -425,7 +422,7 @@ def _optimise(mesh, free, iterations, project, untangling: bool, power=1.0) -> T
     # The facets round the sliding vertices give them the normals all facets would.
     facets = facets[cfg.slide[facets].any(axis=1)]
     points = mesh.points.copy()
-    stars = _stars_cached(tets, free)
+    stars = _stars_cached(mesh, free)
     # Only vertices whose cells changed since their last visit are worth another try; the
     # untangling starts from the vertices of the inverted cells and their neighbours.
     active, reach = free.copy(), free
