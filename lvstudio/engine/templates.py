@@ -328,13 +328,9 @@ def _builtin_and_facts(name: str) -> tuple[TetMesh, dict[str, np.ndarray]]:
     """A built-in template and its :func:`template_facts`, as saved with it; its boundary
     facets are the mesh's own (``TetMesh.boundary_facets`` does not derive them again)."""
     if name in TEMPLATE_FILES:
-        path = asset_path("templates", TEMPLATE_FILES[name])
-        mesh, facts = _read_npz(path), _read_facts(path)
+        mesh, facts = _read_npz(asset_path("templates", TEMPLATE_FILES[name]), facts=True)
     else:
         mesh, facts = _made_on_demand(name)
-    if not set(FACTS) <= set(facts):  # not saved: a template made on demand but not cached
-        coarse = COARSE[name] if name in _GRADED_STEP else None
-        facts = template_facts(mesh, None if coarse is None else _builtin(coarse))
     mesh.topology("facets", lambda _: facts["facets"])
     return mesh, facts
 
@@ -346,7 +342,7 @@ def _made_on_demand(name: str) -> tuple[TetMesh, dict[str, np.ndarray]]:
     cached = cache_dir() / f"{name}-{digest}.npz"
     if cached.is_file():
         try:
-            return _read_npz(cached), _read_facts(cached)
+            return _read_npz(cached, facts=True)
         except InputError as err:
             log.warning("ignoring a damaged cache file: %s", err)
     log.info("making %s from %s (cached afterwards in %s)", name, source, cached.parent)
@@ -356,8 +352,8 @@ def _made_on_demand(name: str) -> tuple[TetMesh, dict[str, np.ndarray]]:
         save_template(mesh, cached)
     except (OSError, InputError) as err:
         log.warning("could not cache %s: %s", name, err)
-        return mesh, {}
-    return mesh, _read_facts(cached)
+        return mesh, template_facts(mesh)
+    return _read_npz(cached, facts=True)
 
 
 @functools.cache
@@ -400,8 +396,9 @@ def save_template(
         np.savez_compressed(f, **arrays)
 
 
-#: What :func:`save_template` keeps beside a template's mesh (:func:`template_facts`).
-FACTS = ("facets", "volume", "centroid", "covariance", "third_moment")
+#: What :func:`save_template` may keep beside a template's mesh (:func:`template_facts`).
+_FACTS = ("facets", "volume", "centroid", "covariance", "third_moment")
+_FACTS += ("companion_vertices", "companion_weights")
 #: Graded templates: not nested in their coarse companion, they keep the P1 weights of their
 #: vertices in its cells (``companion_vertices``, ``companion_weights``).
 _GRADED_STEP = {f"{s}-27.6k" for s in GRADED}
@@ -425,24 +422,22 @@ def template_facts(mesh: TetMesh, companion: TetMesh | None = None) -> dict[str,
     return facts
 
 
-def _read_facts(path: Path) -> dict[str, np.ndarray]:
-    """The :func:`template_facts` saved in ``path`` (read-only; indices as int64)."""
-    keys = (*FACTS, "companion_vertices", "companion_weights")
+def _read_npz(path: Path, key: str | None = None, facts: bool = False):
+    """The template mesh in ``path``, or only its array ``key``; with ``facts``, the mesh and
+    the :func:`template_facts` saved with it (read-only, indices as int64), in one read."""
     try:
         with np.load(path) as data:
-            found = {k: data[k] for k in keys if k in data.files}
-    except (OSError, ValueError) as err:
-        raise InputError(f"{path}: not a template mesh ({err})") from err
-    return {k: frozen(v.astype(np.int64) if v.dtype.kind == "i" else v) for k, v in found.items()}
-
-
-def _read_npz(path: Path, key: str | None = None):
-    """The template mesh in ``path``, or only its array ``key``."""
-    try:
-        with np.load(path) as data:
-            return TetMesh(data["points"], data["tets"]) if key is None else data[key]
+            if key is not None:
+                return data[key]
+            mesh = TetMesh(data["points"], data["tets"])
+            saved = {k: data[k] for k in _FACTS if facts and k in data.files}
     except (OSError, KeyError, ValueError) as err:
         raise InputError(f"{path}: not a template mesh ({err})") from err
+    if not facts:
+        return mesh
+    return mesh, {
+        k: frozen(v.astype(np.int64) if v.dtype.kind == "i" else v) for k, v in saved.items()
+    }
 
 
 def read_tet_mesh(path: str | os.PathLike) -> TetMesh:
